@@ -1,0 +1,30 @@
+# endoar — two set-up commands on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= out/demo
+
+.PHONY: venv test bench demo clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -n 2
+
+bench: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[dev,peers]" || echo "peers not installable; benchmarking without them"
+	$(PY) bench/run_all.py --out out/bench
+
+demo: $(STAMP)
+	$(VENV)/bin/endoar demo --out $(OUT)
+	@echo "report: $(OUT)/report.html"
+
+clean:
+	rm -rf $(VENV) out .pytest_cache
