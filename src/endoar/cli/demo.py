@@ -1,0 +1,64 @@
+"""`endoar demo`: the walkthrough on generated data and the digital twin, written as an HTML report."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import typer
+
+from endoar.cli.common import emit, to_jsonable
+
+logger = logging.getLogger(__name__)
+
+
+def _shared_data() -> Path | None:
+    """../shared/data beside the repository (or the current directory), when present."""
+    here = Path(__file__).resolve()
+    for base in (Path.cwd(), *here.parents):
+        candidate = base.parent / "shared" / "data"
+        if candidate.is_dir():
+            return candidate
+    return None
+
+
+def demo(
+    out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder for report.html and figures."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every generated data set."),
+    as_json: bool = typer.Option(False, "--json", help="Print the headline numbers as one JSON object."),
+) -> None:
+    """Run the end-to-end walkthrough and write OUT/report.html.
+
+    JSON keys: report (path), seconds, and the headline numbers of each section.
+    """
+    from rich.progress import Progress
+
+    from endoar.report.foundations import build_foundations
+    from endoar.report.html import Report
+
+    t0 = time.perf_counter()
+    report = Report(
+        "endoar demo report",
+        intro="Every number below was measured by this run on seeded generated data and, where available, the peers' real data "
+        "in ../shared/data. Thesis figures are quoted beside ours.",
+    )
+    sections = [("navigation foundations", lambda: build_foundations(report, seed=seed, shared_data=_shared_data()))]
+    try:
+        from endoar.report import twin_section  # grows with the digital twin
+
+        sections.append(("digital twin", lambda: twin_section.build_twin(report, out, seed=seed)))
+    except ImportError:
+        logger.debug("twin section not available")
+    summary: dict = {}
+    with Progress(transient=True, disable=as_json) as progress:
+        task = progress.add_task("demo", total=len(sections))
+        for name, build in sections:
+            progress.update(task, description=name)
+            summary.update(build())
+            progress.advance(task)
+    path = report.write(out)
+    summary = {"report": str(path), "seconds": time.perf_counter() - t0, **summary}
+    (Path(out) / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
+    emit(summary, as_json, title="endoar demo")

@@ -1,0 +1,97 @@
+"""The `endoar` command: `endoar calibrate ...`, `endoar register ...`, `endoar demo`, ...
+
+Sub-apps are imported here (each keeps its heavy imports inside its commands, so `endoar --help` is fast).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import typer
+
+from endoar import __version__
+from endoar.cli.common import EXIT_BAD_INPUT, EXIT_FAILURE, bad_input_types, configure_logging, fail
+
+logger = logging.getLogger(__name__)
+
+app = typer.Typer(
+    name="endoar",
+    help="AR surgical guidance for transnasal endoscopy: calibration, registration, digital twin, tracking, depth, AR.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"endoar {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output on stderr (-vv for debug)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors on stderr."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    configure_logging(verbose, quiet)
+
+
+def _register_subapps() -> None:
+    from endoar.cli import calibrate, demo, register
+
+    app.add_typer(calibrate.app, name="calibrate")
+    app.add_typer(register.app, name="register")
+    app.command("demo")(demo.demo)
+    try:  # later layers register themselves when present
+        from endoar.cli import twin
+
+        app.add_typer(twin.app, name="twin")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("twin commands unavailable: %s", exc)
+
+
+_register_subapps()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the typer app; user errors -> one stderr line, exit 2; others -> exit 1."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    if not args or args[-1] in ("--help", "-h"):
+        return _run_standalone(args)  # help text is the one multi-line answer users ask for
+    try:
+        result = app(args=args, standalone_mode=False)
+        if isinstance(result, int) and result:
+            return result
+    except typer.Exit as exc:
+        return int(exc.exit_code or 0)
+    except typer.Abort:
+        fail("aborted", EXIT_FAILURE)
+    except typer.TyperException as exc:  # usage errors from the CLI parser (typer's vendored click)
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            return 0  # the parser has already printed the help
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        fail(" ".join(message.split()), int(getattr(exc, "exit_code", EXIT_BAD_INPUT) or EXIT_BAD_INPUT))
+    except SystemExit as exc:
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 1
+    except bad_input_types() as exc:
+        logger.debug("bad input", exc_info=True)
+        fail(f"{exc}", EXIT_BAD_INPUT)
+    except Exception as exc:  # an internal failure: say so on one line, keep the traceback at debug level
+        logger.debug("internal error", exc_info=True)
+        fail(f"internal error: {type(exc).__name__}: {exc}", EXIT_FAILURE)
+    return 0
+
+
+def _run_standalone(args: list[str]) -> int:
+    try:
+        app(args=args)
+    except SystemExit as exc:
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
