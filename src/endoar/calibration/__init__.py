@@ -1,0 +1,1 @@
+"""Calibration: camera intrinsics (chessboard / ChArUco via OpenCV), pivot, hand-eye, temporal."""
