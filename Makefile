@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n 2
 
 bench: $(STAMP)
-	$(PY) -m pip install --quiet -e ".[dev,peers]" || echo "peers not installable; benchmarking without them"
+	$(PY) -m pip install --quiet --no-deps scikit-surgerycore scikit-surgerycalibration || echo "peers not installable; benchmarking without them"
 	$(PY) bench/run_all.py --out out/bench
 
 demo: $(STAMP)

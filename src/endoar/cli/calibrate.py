@@ -5,7 +5,7 @@ from __future__ import annotations
 import glob
 from enum import Enum
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import typer
 
@@ -91,7 +91,7 @@ def camera(
     ),
     corners: Optional[Path] = typer.Option(None, "--corners", help="Directory of detected-corner files, one 'x y' per line, per view."),
     model: Optional[Path] = typer.Option(None, "--model", help="N x 3 model points (mm) matching each corner file's lines."),
-    image_size: Optional[List[int]] = typer.Option(None, "--image-size", help="W H in px (with --corners).", show_default=False),
+    image_size: Optional[Tuple[int, int]] = typer.Option(None, "--image-size", help="W H in px (with --corners).", show_default=False),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write camera.json here."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -106,8 +106,8 @@ def camera(
             raise UserError("give either --images or --corners, not both")
         if model is None or not image_size:
             raise UserError("--corners needs --model FILE and --image-size W H")
-        if len(image_size) != 2:
-            raise UserError(f"--image-size needs W H, got {image_size}")
+        if min(image_size) <= 0:
+            raise UserError(f"--image-size needs positive W H, got {image_size}")
         image_points = cc.load_corner_files(corners)
         object_points = cc.load_points(model)
         result = cc.calibrate_from_correspondences(image_points, object_points, tuple(image_size))

@@ -58,6 +58,13 @@ _register_subapps()
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the typer app; user errors -> one stderr line, exit 2; others -> exit 1."""
+    try:
+        return _main(argv)
+    except SystemExit as exc:  # from fail(): the message is already on stderr
+        return int(exc.code) if isinstance(exc.code, int) else 1
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or args[-1] in ("--help", "-h"):
         return _run_standalone(args)  # help text is the one multi-line answer users ask for
