@@ -1,0 +1,1 @@
+"""Devices: one Source protocol; simulators and real adapters side by side."""

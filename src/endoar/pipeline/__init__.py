@@ -1,0 +1,1 @@
+"""The live pipeline: records, synchronisation, the runner, recording and replay."""
