@@ -8,9 +8,13 @@ OUT ?= out/demo
 .PHONY: venv test bench demo clean
 
 $(STAMP): pyproject.toml
+	@# Mesa's software EGL for the headless GL renderer (the renderer falls back to ray casting without it)
+	-@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = "0" ] && ! ldconfig -p | grep -q libEGL_mesa; then \
+		(apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri) >/dev/null 2>&1 \
+		|| echo "warning: could not install Mesa EGL; rendering will use the ray-cast backend"; fi
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[all,dev]"
 	touch $(STAMP)
 
 venv: $(STAMP)
