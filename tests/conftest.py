@@ -25,3 +25,4 @@ def shared_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+sys.path.insert(0, str(TESTS_DIR / "registration"))  # shared simulated pointer sessions

@@ -40,10 +40,14 @@ def _root(
 
 
 def _register_subapps() -> None:
-    from endoar.cli import calibrate, demo, register
+    from endoar.cli import calibrate, demo, register, stream
 
     app.add_typer(calibrate.app, name="calibrate")
     app.add_typer(register.app, name="register")
+    app.command("convert")(stream.convert)
+    app.command("replay")(stream.replay)
+    app.command("record")(stream.record)
+    app.add_typer(stream.igtl_app, name="igtl")
     app.command("demo")(demo.demo)
     try:  # later layers register themselves when present
         from endoar.cli import twin

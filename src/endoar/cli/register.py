@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Tuple
 
 import typer
 
@@ -80,3 +80,66 @@ def surface(
     init_matrix = read_matrix_file(init) if init is not None else None
     result = register_surface(mesh, pts, init_fixed_from_moving=init_matrix, trim_fraction=trim)
     emit(result.to_dict(), as_json, title="surface registration")
+
+
+def _tool_key(names: list[str], wanted: str, option: str) -> str:
+    """Match a tool as named in the file: exact, or PLUS-style `<wanted>To<Reference>`."""
+    if wanted in names:
+        return wanted
+    prefixed = [n for n in names if n.startswith(f"{wanted}To")]
+    if len(prefixed) == 1:
+        return prefixed[0]
+    raise UserError(f"{option}: no tool {wanted!r} in the recording (tools: {', '.join(sorted(names)) or 'none'})")
+
+
+@app.command("acquire")
+def acquire(
+    recording: Path = typer.Argument(..., help="Tracked pointer session: .mcap, .igs.mha / .igs.nrrd, or TUM."),
+    pointer: str = typer.Option(..., "--pointer", help="Pointer tool name as in the file (e.g. Stylus)."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Patient reference tool (e.g. Reference); omit for the tracker frame."),
+    tip_mm: Tuple[float, float, float] = typer.Option(..., "--tip-mm", help="Pivot-calibrated tip in the pointer's frame, mm."),
+    model_points: Optional[Path] = typer.Option(None, "--model-points", help="N x 3 model landmarks (mm), in touch order."),
+    min_dwell_s: float = typer.Option(0.5, "--min-dwell-s", help="Shortest rest that counts as a touch."),
+    max_spread_mm: float = typer.Option(1.0, "--max-spread-mm", help="Largest tip wander during a rest."),
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Pointer-based fiducial acquisition (thesis 4.3.1 step III): dwell detection, averaging, registration to the model.
+
+    JSON keys: fiducials_mm [[x, y, z], ...] (reference-tool frame), n_dwells, dwells [...], and with
+    --model-points: reference_from_model 4x4, fre_mm, fiducial_residuals_mm.
+    """
+    import numpy as np
+
+    from endoar.io.convert import read_tracking_any
+    from endoar.io.text import read_points
+    from endoar.registration.acquisition import detect_dwells, require_dwell_count, tip_in_reference
+    from endoar.registration.points import register_points
+
+    if not recording.is_file():
+        raise UserError(f"{recording}: file not found")
+    samples = read_tracking_any(recording)
+    if not samples:
+        raise UserError(f"{recording}: no tracking samples")
+    names = sorted({name for s in samples for name in s.tools})
+    pointer_key = _tool_key(names, pointer, "--pointer")
+    reference_key = _tool_key(names, reference, "--reference") if reference else None
+    times = np.array([s.t_ns for s in samples], dtype=np.float64) * 1e-9
+    ptr = np.stack([s.pose(pointer_key).tracker_from_tool if s.pose(pointer_key).ok else np.full((4, 4), np.nan) for s in samples])
+    ref = None
+    if reference_key:
+        ref = np.stack([s.pose(reference_key).tracker_from_tool if s.pose(reference_key).ok else np.full((4, 4), np.nan) for s in samples])
+    tips = tip_in_reference(ptr, ref, np.asarray(tip_mm))
+    dwells = detect_dwells(times, tips, min_dwell_s=min_dwell_s, max_spread_mm=max_spread_mm)
+    result: dict = {
+        "fiducials_mm": [d.position_mm for d in dwells],
+        "n_dwells": len(dwells),
+        "dwells": [d.to_dict() for d in dwells],
+        "n_samples": len(samples),
+        "valid_fraction": float(np.mean(np.all(np.isfinite(tips), axis=1))),
+    }
+    if model_points is not None:
+        model = read_points(model_points)
+        require_dwell_count(dwells, len(model))
+        reg = register_points(np.array([d.position_mm for d in dwells]), model)
+        result.update(reference_from_model=reg.fixed_from_moving, fre_mm=reg.fre_mm, fiducial_residuals_mm=reg.residuals_mm)
+    emit(result, as_json, title="fiducial acquisition")
