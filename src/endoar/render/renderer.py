@@ -96,8 +96,9 @@ class Renderer:
             {id: (name, mesh)} (ids kept), or an object whose `meshes()` returns one of those (an
             `endoar.anatomy` Anatomy: its structure ids are kept).
         camera: `endoar.geometry.camera.CameraModel` (its distortion is rendered).
-        backend: "auto" or "gl" (OpenGL on headless EGL; falls back to "raycast" with a
-            RuntimeWarning when no context can be made) or "raycast" (exact CPU reference).
+        backend: "gl" (OpenGL on headless EGL; falls back to "raycast" with a RuntimeWarning when no
+            context can be made), "raycast" (exact CPU reference), or "auto": GL on a hardware GPU,
+            ray casting when the only GL is Mesa's software rasteriser (measured faster here).
         light_offsets_mm: (L, 3) point-light positions in the camera frame, mm (default: two lights
             1.5 mm either side of the lens, in the tip plane).
         seed: seeds the endoscopic texture and, with each frame_index, all per-frame randomness.
@@ -162,6 +163,13 @@ class Renderer:
                     stacklevel=2,
                 )
                 self._impl = None
+        if backend == "auto" and self._impl is not None and _is_software_gl(self._impl):
+            # Measured (bench/bench_render.py): on Mesa's software rasteriser the embree ray caster is
+            # faster than GL at 256x256, so "auto" takes it; "gl" still forces OpenGL.
+            logger.info("auto backend: software OpenGL (%s) is slower than ray casting here; using raycast",
+                        self._impl.ctx.info.get("GL_RENDERER"))
+            self._impl.close()
+            self._impl = None
         if self._impl is None:
             self._impl = RaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
         self.backend = self._impl.name
@@ -254,3 +262,12 @@ class Renderer:
             self.close()
         except Exception:
             pass
+
+
+def _is_software_gl(impl) -> bool:
+    """True when the GL context runs on a CPU rasteriser (llvmpipe, softpipe, swrast)."""
+    try:
+        name = str(impl.ctx.info.get("GL_RENDERER", "")).lower()
+    except Exception:  # a context without info: assume hardware
+        return False
+    return any(key in name for key in ("llvmpipe", "softpipe", "swrast"))
