@@ -51,6 +51,12 @@ def demo(
         sections.append(("digital twin", lambda: twin_section.build_twin(report, out, seed=seed)))
     except ImportError:
         logger.debug("twin section not available")
+    try:
+        from endoar.report import depth_section  # depth networks on held-out twin frames
+
+        sections.append(("depth", lambda: depth_section.build_depth(report, out, seed=seed)))
+    except ImportError:
+        logger.debug("depth section not available")
     summary: dict = {}
     with Progress(transient=True, disable=as_json) as progress:
         task = progress.add_task("demo", total=len(sections))

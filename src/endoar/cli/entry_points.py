@@ -40,7 +40,7 @@ def _root(
 
 
 def _register_subapps() -> None:
-    from endoar.cli import calibrate, demo, register, stream
+    from endoar.cli import calibrate, demo, register, stream, track
 
     app.add_typer(calibrate.app, name="calibrate")
     app.add_typer(register.app, name="register")
@@ -48,6 +48,7 @@ def _register_subapps() -> None:
     app.command("replay")(stream.replay)
     app.command("record")(stream.record)
     app.add_typer(stream.igtl_app, name="igtl")
+    app.add_typer(track.app, name="track")
     app.command("demo")(demo.demo)
     try:  # later layers register themselves when present
         from endoar.cli import twin
@@ -55,6 +56,18 @@ def _register_subapps() -> None:
         app.add_typer(twin.app, name="twin")
     except ImportError as exc:  # pragma: no cover - only while a layer is missing
         logger.debug("twin commands unavailable: %s", exc)
+    try:
+        from endoar.cli import depth
+
+        app.add_typer(depth.app, name="depth")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("depth commands unavailable: %s", exc)
+    try:
+        from endoar.cli import style
+
+        app.add_typer(style.app, name="style")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("style commands unavailable: %s", exc)
 
 
 _register_subapps()
