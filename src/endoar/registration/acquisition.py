@@ -77,6 +77,7 @@ def detect_dwells(
     max_spread_mm: float = 1.0,
     trim_s: float = 0.1,
     min_separation_mm: float = 3.0,
+    smooth_s: float = 0.25,
 ) -> list[Dwell]:
     """Find the moments the tip rests still.
 
@@ -87,6 +88,8 @@ def detect_dwells(
         max_spread_mm: every sample of a dwell lies within this distance of the dwell's median.
         trim_s: drop this much at each end of a dwell before averaging (touch-down / lift-off).
         min_separation_mm: consecutive dwells closer than this are merged (the user paused twice on one landmark).
+        smooth_s: the stillness test runs on a moving average over this window, so tracker noise (an EM
+            tracker's ~0.5 mm jitter) does not break a dwell; the fiducial averages the raw samples.
 
     Returns:
         Dwells in time order.
@@ -100,6 +103,7 @@ def detect_dwells(
     valid = np.all(np.isfinite(p), axis=1)
     idx = np.flatnonzero(valid)
     t, p = t[idx], p[idx]
+    q = _moving_average(t, p, smooth_s)
     dwells: list[Dwell] = []
     start = 0
     n = len(t)
@@ -107,8 +111,8 @@ def detect_dwells(
         # grow a window from `start` while all samples stay within max_spread of the running median
         end = start + 1
         while end < n:
-            centre = np.median(p[start:end + 1], axis=0)
-            if np.max(np.linalg.norm(p[start:end + 1] - centre, axis=1)) > max_spread_mm:
+            centre = np.median(q[start:end + 1], axis=0)
+            if np.max(np.linalg.norm(q[start:end + 1] - centre, axis=1)) > max_spread_mm:
                 break
             end += 1
         if t[end - 1] - t[start] >= min_dwell_s:
@@ -132,6 +136,16 @@ def detect_dwells(
             start += 1
     logger.info("detected %d dwells in %d valid samples", len(dwells), n)
     return dwells
+
+
+def _moving_average(t: np.ndarray, p: np.ndarray, window_s: float) -> np.ndarray:
+    """Centred moving average over a time window (samples within +-window/2), (N, 3)."""
+    if window_s <= 0 or len(t) < 3:
+        return p
+    csum = np.vstack([np.zeros((1, 3)), np.cumsum(p, axis=0)])
+    lo = np.searchsorted(t, t - window_s / 2, side="left")
+    hi = np.searchsorted(t, t + window_s / 2, side="right")
+    return (csum[hi] - csum[lo]) / (hi - lo)[:, None]
 
 
 def require_dwell_count(dwells: list[Dwell], n_expected: int) -> None:
