@@ -1,0 +1,538 @@
+"""Draw the augmented view: annotations, registered pre-operative structures, target, planned path, HUD.
+
+All drawing is OpenCV (anti-aliased, sub-pixel coordinates with `shift`), onto a copy of an RGB
+frame. The frame is the undistorted image by default (the thesis overlays onto undistorted frames
+seen by a distortion-free virtual camera); pass `distort=True` to draw onto the raw image.
+
+Frames: the pose is `world_from_camera` (a SyncedPose); annotations are in the world frame; the
+scene's meshes and path are in the model frame, registered by `world_from_model`, so
+`camera_from_model = inv(world_from_camera) @ world_from_model`.
+
+- Annotations: points / labels as discs whose radius is the projection of a sphere of
+  `marker_radius_mm` (r_px = f R / distance, clipped to [2, 30] px): nearer is bigger; polylines as
+  anti-aliased lines; hidden parts (behind the predicted depth) faint and thin.
+- Structures: silhouettes from the mesh (front faces projected and filled per triangle with
+  cv2.fillConvexPoly), drawn translucent and outlined (cv2.findContours) as an X-ray view: critical
+  structures lie behind the mucosa, so they are not depth-tested. The target is highlighted (thick
+  outline, stronger fill, label with its distance; an arrow at the border when it is out of view).
+- Planned path: rings of `ring_radius_mm` perpendicular to the path every `ring_spacing_mm`,
+  projected; ring parts behind the predicted surface are not drawn.
+- HUD: tracking status, pose age, latency, warnings.
+
+Tracking not OK (STALE / INVALID / MISSING, or no pose): a red border and a banner
+"TRACKING <STATUS>", and nothing drawn from the pose (no anatomy, no annotations) - never a
+silent wrong overlay.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping, Sequence
+
+import cv2
+import numpy as np
+import trimesh
+
+from endoar.ar.annotations import Annotation, AnnotationKind, AnnotationStore, project_annotations
+from endoar.checks import check_shape
+from endoar.errors import ShapeError
+from endoar.geometry.camera import CameraModel
+from endoar.geometry.transforms import check_transform, invert_transform
+from endoar.pipeline.sync import SyncedPose
+
+__all__ = [
+    "OverlayLayers",
+    "OverlayScene",
+    "HudInfo",
+    "COLOURS",
+    "render_overlay",
+    "structure_mask",
+    "path_rings",
+]
+
+logger = logging.getLogger(__name__)
+
+_SHIFT = 4
+_SCALE = 1 << _SHIFT
+
+#: RGB colours by structure name prefix, plus the overlay's own elements.
+COLOURS: dict[str, tuple[int, int, int]] = {
+    "carotid": (230, 40, 40),
+    "optic_nerve": (250, 210, 40),
+    "target": (40, 230, 120),
+    "structure": (200, 80, 220),
+    "path": (40, 200, 250),
+    "annotation": (255, 140, 0),
+    "hidden": (170, 170, 170),
+    "ok": (60, 220, 60),
+    "caution": (255, 190, 0),
+    "danger": (255, 40, 40),
+    "stale": (230, 20, 20),
+    "text": (255, 255, 255),
+}
+
+
+def _colour(name: str, colours: Mapping[str, tuple[int, int, int]]) -> tuple[int, int, int]:
+    if name in colours:
+        return tuple(int(c) for c in colours[name])
+    for prefix, col in colours.items():
+        if name.startswith(prefix):
+            return tuple(int(c) for c in col)
+    return tuple(int(c) for c in colours.get("structure", COLOURS["structure"]))
+
+
+@dataclass(frozen=True)
+class OverlayLayers:
+    """Which layers to draw (all on by default)."""
+
+    annotations: bool = True
+    labels: bool = True
+    hidden_annotations: bool = True  # draw occluded annotation parts faintly
+    structures: bool = True
+    fill_structures: bool = True
+    outline_structures: bool = True
+    target: bool = True
+    path: bool = True
+    hud: bool = True
+    structure_alpha: float = 0.3
+    target_alpha: float = 0.45
+
+    def __post_init__(self) -> None:
+        for name in ("structure_alpha", "target_alpha"):
+            a = getattr(self, name)
+            if not 0.0 <= a <= 1.0:
+                raise ValueError(f"{name}: expected a value in [0, 1], got {a}")
+
+
+def path_rings(path_model, radius_mm: float, spacing_mm: float, points_per_ring: int = 24) -> np.ndarray:
+    """Rings perpendicular to a path: (R, P, 3) points, mm, path frame.
+
+    The path is resampled every `spacing_mm` of arc length (first ring one spacing in); each ring
+    is a circle of `radius_mm` in the plane normal to the local tangent (central differences).
+    """
+    from endoar.ar.annotations import resample_polyline
+
+    p = check_shape(path_model, "K 3", name="path_model")
+    if len(p) < 2:
+        raise ShapeError(f"path_model: expected >= 2 points, got {len(p)}")
+    if not (radius_mm > 0 and spacing_mm > 0):
+        raise ValueError(f"radius_mm, spacing_mm: expected > 0, got {radius_mm}, {spacing_mm}")
+    samples, s = resample_polyline(p, spacing_mm)
+    dense, _ = resample_polyline(p, min(spacing_mm, 0.5))
+    s_dense = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))]
+    tang = np.gradient(dense, s_dense, axis=0)
+    tang = np.stack([np.interp(s, s_dense, tang[:, k]) for k in range(3)], axis=1)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    ref = np.where(np.abs(tang[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    a = np.cross(tang, ref)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(tang, a)
+    ang = np.linspace(0.0, 2 * np.pi, points_per_ring, endpoint=False)
+    rings = samples[:, None] + radius_mm * (np.cos(ang)[None, :, None] * a[:, None] + np.sin(ang)[None, :, None] * b[:, None])
+    return rings[1:] if len(rings) > 2 else rings
+
+
+@dataclass(frozen=True, eq=False)
+class OverlayScene:
+    """The registered pre-operative plan: structures, target, planned path (model frame).
+
+    Attributes:
+        structures: name -> closed trimesh, mm, model frame (outward normals).
+        world_from_model: (4, 4) registration, mm (identity by default).
+        target: name of the target structure (highlighted), or None.
+        path_model: (K, 3) planned path, mm, model frame, or None.
+        ring_radius_mm: radius of the path rings, mm.
+        ring_spacing_mm: spacing of the rings along the path, mm.
+        colours: RGB by name / prefix (`COLOURS`).
+    """
+
+    structures: Mapping[str, trimesh.Trimesh] = field(default_factory=dict)
+    world_from_model: np.ndarray | None = None
+    target: str | None = "target"
+    path_model: np.ndarray | None = None
+    ring_radius_mm: float = 2.0
+    ring_spacing_mm: float = 5.0
+    colours: Mapping[str, tuple[int, int, int]] = field(default_factory=lambda: dict(COLOURS))
+
+    def __post_init__(self) -> None:
+        wm = np.eye(4) if self.world_from_model is None else check_transform(self.world_from_model, "world_from_model")
+        wm = wm.copy()
+        wm.setflags(write=False)
+        object.__setattr__(self, "world_from_model", wm)
+        object.__setattr__(self, "structures", dict(self.structures))
+        if self.target is not None and self.target not in self.structures:
+            object.__setattr__(self, "target", None)
+        rings = None
+        if self.path_model is not None:
+            rings = path_rings(self.path_model, self.ring_radius_mm, self.ring_spacing_mm)
+        object.__setattr__(self, "_rings", rings)
+        # per-structure vertex / face arrays, front-face tests need outward normals
+        geo = {}
+        for name, m in self.structures.items():
+            geo[name] = (np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64),
+                         np.asarray(m.face_normals, dtype=np.float64))
+        object.__setattr__(self, "_geometry", geo)
+
+    @classmethod
+    def from_anatomy(cls, anatomy, world_from_model=None, path="centreline", **kwargs) -> "OverlayScene":
+        """Scene from an Anatomy: its structures, its "target", and `path` ("centreline" = the
+        anatomy's centreline_mm, an (K, 3) array, or None)."""
+        if isinstance(path, str):
+            if path != "centreline":
+                raise ValueError(f"path: expected 'centreline', an array or None, got {path!r}")
+            path = anatomy.centreline_mm
+        return cls(structures=anatomy.structures, world_from_model=world_from_model, path_model=path, **kwargs)
+
+    @property
+    def rings_model(self) -> np.ndarray | None:
+        """(R, P, 3) path rings, mm, model frame (None without a path)."""
+        return self._rings
+
+
+@dataclass(frozen=True)
+class HudInfo:
+    """What the HUD shows besides the pose status.
+
+    Attributes:
+        latency_ms: capture-to-display (or capture-to-output) latency, ms (NaN: not shown).
+        fps: display rate, Hz (NaN: not shown).
+        warnings: lines to show (e.g. guidance messages), most severe first.
+        level: "OK" / "CAUTION" / "DANGER" / "UNKNOWN": colour of the warning lines.
+    """
+
+    latency_ms: float = float("nan")
+    fps: float = float("nan")
+    warnings: tuple[str, ...] = ()
+    level: str = "OK"
+
+
+# ---------------------------------------------------------------------- projection helpers
+def _to_camera(points: np.ndarray, camera_from_x: np.ndarray) -> np.ndarray:
+    return points @ camera_from_x[:3, :3].T + camera_from_x[:3, 3]
+
+
+def _fixed(pix: np.ndarray) -> np.ndarray:
+    return np.round(pix * _SCALE).astype(np.int32)
+
+
+def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, distort: bool = False,
+                   near_mm: float = 0.5, supersample: int = 4) -> np.ndarray:
+    """Silhouette of a closed mesh in the image: (h, w) bool.
+
+    Front faces (normal towards the camera) with all three vertices beyond `near_mm` are projected
+    and filled one by one (cv2.fillConvexPoly; cv2.fillPoly with many polygons would XOR overlaps).
+    OpenCV fills every pixel an edge touches (a half-pixel dilation), so the mask is drawn
+    `supersample` times finer and a pixel is set when at least half of it is covered.
+
+    Args:
+        mesh_or_geometry: trimesh (outward normals), or (vertices (V, 3), faces (F, 3), face_normals (F, 3)).
+        camera: CameraModel.
+        camera_from_model: (4, 4), mm.
+        distort: project with lens distortion.
+        near_mm: faces closer than this are skipped.
+        supersample: integer oversampling factor (1: OpenCV's fill as it is).
+    """
+    if isinstance(mesh_or_geometry, trimesh.Trimesh):
+        v, f, n = (np.asarray(mesh_or_geometry.vertices, dtype=np.float64), np.asarray(mesh_or_geometry.faces),
+                   np.asarray(mesh_or_geometry.face_normals, dtype=np.float64))
+    else:
+        v, f, n = mesh_or_geometry
+    cm = np.asarray(camera_from_model, dtype=np.float64)
+    w, h = camera.image_size
+    ss = max(1, int(supersample))
+    out = np.zeros((h, w), dtype=bool)
+    vc = _to_camera(v, cm)
+    nc = n @ cm[:3, :3].T
+    tri_c = vc[f]  # (F, 3, 3)
+    front = np.einsum("fi,fi->f", nc, tri_c.mean(axis=1)) < 0
+    front &= np.all(tri_c[:, :, 2] > near_mm, axis=1)
+    if not np.any(front):
+        return out
+    uv = camera.project(vc, distort=distort)
+    tri_uv = uv[f[front]]  # (F', 3, 2)
+    tri_uv = tri_uv[np.all(np.isfinite(tri_uv), axis=(1, 2))]
+    lo, hi = tri_uv.min(axis=1), tri_uv.max(axis=1)
+    on = (hi[:, 0] >= -1) & (lo[:, 0] <= w) & (hi[:, 1] >= -1) & (lo[:, 1] <= h)
+    tri_uv = tri_uv[on]
+    if len(tri_uv) == 0:
+        return out
+    # work on the bounding box of the visible triangles only, ss times finer
+    x0 = int(max(0, np.floor(tri_uv[..., 0].min()) - 1))
+    y0 = int(max(0, np.floor(tri_uv[..., 1].min()) - 1))
+    x1 = int(min(w, np.ceil(tri_uv[..., 0].max()) + 2))
+    y1 = int(min(h, np.ceil(tri_uv[..., 1].max()) + 2))
+    bw, bh = x1 - x0, y1 - y0
+    fine_mask = np.zeros((bh * ss, bw * ss), dtype=np.uint8)
+    # the pixel centre (u, v) of the image is the centre of an ss x ss block of the fine grid
+    local = np.clip(tri_uv - [x0, y0], -4 * max(w, h), 5 * max(w, h))
+    fine = (local + 0.5) * ss - 0.5
+    for tri in _fixed(fine):
+        cv2.fillConvexPoly(fine_mask, tri, 255, lineType=cv2.LINE_8, shift=_SHIFT)
+    if ss == 1:
+        out[y0:y1, x0:x1] = fine_mask > 0
+    else:
+        cover = cv2.resize(fine_mask, (bw, bh), interpolation=cv2.INTER_AREA)  # mean coverage, 0..255
+        out[y0:y1, x0:x1] = cover >= 128
+    return out
+
+
+def _blend(img: np.ndarray, mask: np.ndarray, colour, alpha: float) -> None:
+    if alpha <= 0 or not np.any(mask):
+        return
+    col = np.asarray(colour, dtype=np.float32)
+    img[mask] = np.clip((1.0 - alpha) * img[mask].astype(np.float32) + alpha * col, 0, 255).astype(np.uint8)
+
+
+def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int) -> None:
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if contours:
+        cv2.drawContours(img, contours, -1, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
+
+
+def _text(img: np.ndarray, text: str, org, colour=(255, 255, 255), scale: float = 0.4, thickness: int = 1) -> None:
+    x, y = int(org[0]), int(org[1])
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness + 2, cv2.LINE_AA)
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, tuple(int(c) for c in colour), thickness,
+                cv2.LINE_AA)
+
+
+def _font_scale(img: np.ndarray) -> float:
+    return float(np.clip(img.shape[1] / 640.0, 0.3, 1.0))
+
+
+def _sample_depth(depth: np.ndarray, pix: np.ndarray) -> np.ndarray:
+    h, w = depth.shape
+    iu = np.floor(pix[:, 0] + 0.5)
+    iv = np.floor(pix[:, 1] + 0.5)
+    ok = np.isfinite(iu + iv) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    out = np.full(len(pix), np.nan)
+    out[ok] = depth[iv[ok].astype(int), iu[ok].astype(int)]
+    return out
+
+
+# ---------------------------------------------------------------------- layers
+def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers: OverlayLayers, distort: bool,
+                     camera_centre_model: np.ndarray) -> None:
+    w, h = camera.image_size
+    thick = max(1, int(round(img.shape[1] / 256)))
+    for name, geo in scene._geometry.items():
+        is_target = name == scene.target
+        if is_target and not layers.target:
+            continue
+        if not is_target and not layers.structures:
+            continue
+        colour = _colour(name, scene.colours)
+        mask = structure_mask(geo, camera, camera_from_model, distort=distort)
+        if is_target:
+            if layers.fill_structures:
+                _blend(img, mask, colour, layers.target_alpha)
+            _outline(img, mask, colour, 2 * thick + 1)
+            centre = geo[0].mean(axis=0)
+            dist = float(np.linalg.norm(centre - camera_centre_model))
+            if np.any(mask):
+                ys, xs = np.nonzero(mask)
+                if layers.labels:
+                    _text(img, f"TARGET {dist:.0f} mm", (xs.mean() - 30, max(12, ys.min() - 4)), colour,
+                          _font_scale(img))
+            else:
+                _target_arrow(img, camera, camera_from_model, centre, colour, dist, layers.labels)
+        else:
+            if layers.fill_structures:
+                _blend(img, mask, colour, layers.structure_alpha)
+            if layers.outline_structures:
+                _outline(img, mask, colour, thick)
+
+
+def _target_arrow(img, camera, camera_from_model, centre_model, colour, dist: float, label: bool) -> None:
+    """An arrow at the image border towards an off-screen (or behind-the-camera) target."""
+    w, h = camera.image_size
+    c = _to_camera(centre_model[None], camera_from_model)[0]
+    direction = c[:2] if c[2] <= 0 else (camera.project(c[None], distort=False)[0] - [camera.cx, camera.cy])
+    norm = float(np.linalg.norm(direction))
+    if norm == 0 or not np.isfinite(norm):
+        return
+    d = direction / norm
+    half = np.array([w / 2.0 - 12, h / 2.0 - 12])
+    scale = float(np.min(half / np.maximum(np.abs(d), 1e-9)))
+    tip = np.array([camera.cx, camera.cy]) + d * scale
+    tail = tip - d * max(12.0, w / 16.0)
+    cv2.arrowedLine(img, tuple(int(x) for x in tail), tuple(int(x) for x in tip), colour, 2, cv2.LINE_AA,
+                    tipLength=0.4)
+    if label:
+        _text(img, f"target {dist:.0f} mm", (min(max(tail[0] - 30, 2), w - 80), min(max(tail[1], 12), h - 4)),
+              colour, _font_scale(img))
+
+
+def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, distort: bool) -> None:
+    rings = scene.rings_model
+    if rings is None:
+        return
+    colour = _colour("path", scene.colours)
+    f = 0.5 * (camera.fx + camera.fy)
+    for ring in rings:
+        pc = _to_camera(ring, camera_from_model)
+        if np.any(pc[:, 2] <= 0.5):
+            continue
+        pix = camera.project(pc, distort=distort)
+        vis = np.isfinite(pix).all(axis=1)
+        if depth is not None:
+            d = _sample_depth(depth, pix)
+            vis &= ~(np.isfinite(d) & (pc[:, 2] > d + 0.5 + 0.05 * d))
+        if not np.any(vis):
+            continue
+        dist = float(np.linalg.norm(pc.mean(axis=0)))
+        thick = int(np.clip(round(f * 0.25 / max(dist, 1e-6)), 1, 4))
+        pts = _fixed(pix)
+        n = len(pts)
+        if np.all(vis):
+            cv2.polylines(img, [pts], True, colour, thick, cv2.LINE_AA, shift=_SHIFT)
+        else:
+            for i in range(n):
+                j = (i + 1) % n
+                if vis[i] and vis[j]:
+                    cv2.line(img, tuple(pts[i]), tuple(pts[j]), colour, thick, cv2.LINE_AA, shift=_SHIFT)
+
+
+def _marker_radius(f: float, radius_mm: float, distance_mm: float) -> float:
+    return float(np.clip(f * radius_mm / max(distance_mm, 1e-6), 2.0, 30.0))
+
+
+def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camera, depth, layers: OverlayLayers,
+                      distort: bool, marker_radius_mm: float, colours) -> None:
+    if not items:
+        return
+    projected = project_annotations(items, camera, world_from_camera, depth, distort=distort)
+    f = 0.5 * (camera.fx + camera.fy)
+    col = _colour("annotation", colours)
+    hidden_col = _colour("hidden", colours)
+    fs = _font_scale(img)
+    for a, pa in zip(items, projected):
+        pix, vis, dist = pa.pixels, pa.visible, pa.distance_mm
+        finite = np.isfinite(pix).all(axis=1) & (dist > 0)
+        if a.kind is AnnotationKind.POLYLINE:
+            pts = _fixed(np.where(np.isfinite(pix), pix, 0.0))
+            for i in range(len(pts) - 1):
+                if not (finite[i] and finite[i + 1]):
+                    continue
+                both = vis[i] and vis[i + 1]
+                if not both and not layers.hidden_annotations:
+                    continue
+                thick = int(np.clip(round(f * 0.3 / max(dist[i], 1e-6)), 1, 6)) if both else 1
+                cv2.line(img, tuple(pts[i]), tuple(pts[i + 1]), col if both else hidden_col, thick, cv2.LINE_AA,
+                         shift=_SHIFT)
+            anchor = 0
+        else:
+            if not finite[0]:
+                continue
+            r = _marker_radius(f, marker_radius_mm, dist[0])
+            c = tuple(_fixed(pix[0]))
+            rr = int(round(r * _SCALE))
+            if vis[0]:
+                cv2.circle(img, c, rr, col, -1, cv2.LINE_AA, shift=_SHIFT)
+                cv2.circle(img, c, rr, (0, 0, 0), 1, cv2.LINE_AA, shift=_SHIFT)
+            elif layers.hidden_annotations:
+                cv2.circle(img, c, rr, hidden_col, 1, cv2.LINE_AA, shift=_SHIFT)
+            anchor = 0
+        if layers.labels and a.label and finite[anchor] and (vis[anchor] or layers.hidden_annotations):
+            r = _marker_radius(f, marker_radius_mm, dist[anchor])
+            _text(img, a.label, (pix[anchor, 0] + r + 3, pix[anchor, 1] + 4), col if vis[anchor] else hidden_col, fs)
+
+
+def _draw_hud(img, pose: SyncedPose | None, hud: HudInfo | None, colours, top: int = 0) -> None:
+    fs = _font_scale(img)
+    line = int(round(22 * fs / 0.5))
+    status = pose.status.value if pose is not None else "MISSING"
+    ok = pose is not None and pose.ok
+    col = _colour("ok" if ok else "stale", colours)
+    age = f"  age {pose.age_ms:.0f} ms" if pose is not None and np.isfinite(pose.age_ms) else ""
+    flags = f" ({pose.flags[0]})" if pose is not None and pose.flags and not ok else ""
+    y = top + line  # below the banner when there is one
+    _text(img, f"TRACKING {status}{age}{flags}", (6, y), col, fs)
+    y += line
+    if hud is not None:
+        extra = []
+        if np.isfinite(hud.latency_ms):
+            extra.append(f"latency {hud.latency_ms:.0f} ms")
+        if np.isfinite(hud.fps):
+            extra.append(f"{hud.fps:.0f} fps")
+        if extra:
+            _text(img, "  ".join(extra), (6, y), _colour("text", colours), fs)
+            y += line
+        wcol = _colour({"DANGER": "danger", "CAUTION": "caution"}.get(hud.level, "text"), colours)
+        for msg in hud.warnings:
+            _text(img, msg, (6, y), wcol, fs)
+            y += line
+
+
+def _draw_stale(img, pose: SyncedPose | None, colours) -> int:
+    """Red border and banner; returns the banner's height, px."""
+    h, w = img.shape[:2]
+    col = _colour("stale", colours)
+    border = max(4, w // 64)
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), col, border)
+    status = pose.status.value if pose is not None else "MISSING"
+    fs = _font_scale(img) * 1.2
+    text = f"TRACKING {status}"
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, fs, 2)
+    bh = th + base + 8
+    cv2.rectangle(img, (0, 0), (w - 1, bh), col, -1)
+    cv2.putText(img, text, ((w - tw) // 2, th + 4), cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 2, cv2.LINE_AA)
+    return bh
+
+
+# ---------------------------------------------------------------------- entry point
+def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
+                   annotations: AnnotationStore | Iterable[Annotation] = (), scene: OverlayScene | None = None,
+                   depth_mm=None, layers: OverlayLayers = OverlayLayers(), hud: HudInfo | None = None,
+                   distort: bool = False, marker_radius_mm: float = 0.75) -> np.ndarray:
+    """The augmented frame.
+
+    Args:
+        image: (h, w, 3) uint8 RGB (or (h, w) grey) frame of `camera`.
+        camera: CameraModel of the frame.
+        pose: SyncedPose of world_from_camera (`SyncedPose.fixed(T)` for a known pose); None or not
+            OK -> the stale state (red border, banner, nothing drawn from the pose).
+        annotations: store or iterable of Annotation (world frame).
+        scene: registered structures / target / path, or None.
+        depth_mm: (h, w) predicted z-depth of this frame, mm, for occlusion of annotations and rings.
+        layers: OverlayLayers.
+        hud: HudInfo (latency, fps, warnings), drawn when `layers.hud`.
+        distort: the frame is the raw (distorted) image.
+        marker_radius_mm: physical radius of a point annotation's disc, mm.
+
+    Returns:
+        (h, w, 3) uint8 RGB, a new array.
+    """
+    img = np.asarray(image)
+    w, h = camera.image_size
+    if img.shape[:2] != (h, w) or img.ndim not in (2, 3):
+        raise ShapeError(f"image: expected shape ({h}, {w}[, 3]) for image_size {camera.image_size}, got {img.shape}")
+    out = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB) if img.ndim == 2 else np.array(img[..., :3], dtype=np.uint8, copy=True)
+    out = np.ascontiguousarray(out)
+    depth = None
+    if depth_mm is not None:
+        depth = np.asarray(depth_mm, dtype=np.float64)
+        if depth.shape != (h, w):
+            raise ShapeError(f"depth_mm: expected shape ({h}, {w}), got {depth.shape}")
+    colours = scene.colours if scene is not None else COLOURS
+    tracking_ok = pose is not None and pose.ok and np.all(np.isfinite(pose.world_from_tool))
+    banner = 0
+    if tracking_ok:
+        world_from_camera = np.asarray(pose.world_from_tool)
+        if scene is not None:
+            camera_from_model = invert_transform(world_from_camera) @ scene.world_from_model
+            centre_model = (invert_transform(scene.world_from_model) @ world_from_camera)[:3, 3]
+            if layers.structures or layers.target:
+                _draw_structures(out, scene, camera, camera_from_model, layers, distort, centre_model)
+            if layers.path:
+                _draw_path(out, scene, camera, camera_from_model, depth, distort)
+        if layers.annotations:
+            items = annotations.list() if isinstance(annotations, AnnotationStore) else list(annotations)
+            _draw_annotations(out, items, camera, world_from_camera, depth, layers, distort, marker_radius_mm,
+                              colours)
+    else:
+        banner = _draw_stale(out, pose, colours)
+    if layers.hud:
+        _draw_hud(out, pose, hud, colours, top=banner)
+    return out

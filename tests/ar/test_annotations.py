@@ -1,0 +1,319 @@
+"""Annotations (eqs. 4.2-4.3): exact placement on an analytic plane, anchoring across poses, occlusion, polylines, store."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from endoar.ar.annotations import (
+    Annotation,
+    AnnotationStore,
+    depth_at,
+    place_annotation,
+    place_polyline,
+    project_annotations,
+    resample_polyline,
+)
+from endoar.errors import DataError, FrameError, ShapeError
+from endoar.geometry.camera import CameraModel
+from endoar.geometry.transforms import invert_transform, make_transform
+from endoar.pipeline.sync import PoseBuffer, SyncedPose
+
+# A tilted plane n . p = c in the world frame, mm.
+PLANE_N = np.array([0.2, -0.3, 1.0]) / np.linalg.norm([0.2, -0.3, 1.0])
+PLANE_C = 30.0
+
+
+def _pose(rotvec, t) -> np.ndarray:
+    return make_transform(Rotation.from_rotvec(rotvec).as_matrix(), t)
+
+
+POSE_A = _pose([0.05, -0.04, 0.1], [1.0, -2.0, 0.0])
+POSE_B = _pose([-0.12, 0.15, -0.3], [4.0, 1.5, 6.0])
+
+
+def plane_depth(camera: CameraModel, world_from_camera: np.ndarray, distorted: bool = False) -> np.ndarray:
+    """Exact z-depth of the plane for every pixel (float64), NaN where the ray misses it."""
+    rays = camera.pixel_rays(distorted=distorted)  # (h, w, 3), z = 1
+    r_world = rays @ world_from_camera[:3, :3].T
+    o = world_from_camera[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (PLANE_C - PLANE_N @ o) / (r_world @ PLANE_N)
+    return np.where(s > 0, s, np.nan)
+
+
+@pytest.fixture(scope="module")
+def camera() -> CameraModel:
+    return CameraModel.from_fov(90.0, (256, 256))
+
+
+@pytest.fixture(scope="module")
+def camera_dist() -> CameraModel:
+    return CameraModel.from_fov(100.0, (256, 256), dist=(-0.25, 0.06, 0.001, -0.0005, 0.0))
+
+
+# ---------------------------------------------------------------------- placement
+def test_feature_place_on_plane_exact(camera):
+    depth = plane_depth(camera, POSE_A)
+    for uv in [(128, 128), (40, 200), (230, 17)]:
+        a = place_annotation(uv, depth, camera, POSE_A, t_ns=5)
+        # eq. 4.2 / 4.3 by hand: p_c = K^-1 d [u v 1]^T, p_w = world_from_camera p_c
+        d = depth[uv[1], uv[0]]
+        p_c = np.linalg.inv(camera.K) @ (d * np.array([uv[0], uv[1], 1.0]))
+        p_w = POSE_A[:3, :3] @ p_c + POSE_A[:3, 3]
+        np.testing.assert_allclose(a.points_world[0], p_w, atol=1e-6)
+        assert abs(PLANE_N @ a.points_world[0] - PLANE_C) < 1e-6  # on the plane
+        assert a.depth_mm[0] == pytest.approx(d, abs=1e-9)
+        assert a.kind.value == "point" and a.created_t_ns == 5
+        np.testing.assert_array_equal(a.pixels_px, [uv])
+
+
+def test_feature_anchored_across_poses_matches_opencv_projection(camera_dist):
+    """Placed in view A (raw distorted pixels), seen from B: lands where cv2.projectPoints puts the plane point."""
+    cam = camera_dist
+    depth_a = plane_depth(cam, POSE_A, distorted=True)
+    depth_b = plane_depth(cam, POSE_B, distorted=True)
+    store = AnnotationStore()
+    clicks = [(128, 128), (100, 140), (180, 150)]
+    for uv in clicks:
+        store.add(place_annotation(uv, depth_a, cam, POSE_A, undistort=True))
+    proj = project_annotations(store, cam, POSE_B, depth_b, distort=True)
+    cam_from_world = invert_transform(POSE_B)
+    rvec, _ = cv2.Rodrigues(cam_from_world[:3, :3])
+    for (uv, a, pa) in zip(clicks, store.list(), proj):
+        # the true plane point under the click in view A
+        ray = cam.backproject(np.array([uv], float), [1.0], undistort=True)[0]
+        r_w = POSE_A[:3, :3] @ ray
+        s = (PLANE_C - PLANE_N @ POSE_A[:3, 3]) / (PLANE_N @ r_w)
+        p_true = POSE_A[:3, 3] + s * r_w
+        ref, _ = cv2.projectPoints(p_true[None], rvec, cam_from_world[:3, 3], cam.K, cam.dist)
+        assert pa.id == a.id
+        np.testing.assert_allclose(pa.pixels[0], ref.reshape(2), atol=1e-4)  # sub-pixel (1e-4 px)
+        assert pa.visible[0]
+        assert pa.distance_mm[0] == pytest.approx(np.linalg.norm(cam_from_world[:3, :3] @ p_true + cam_from_world[:3, 3]),
+                                                  abs=1e-6)
+    # re-placing from B at the pixel where it appears gives back the same world point (depth at a sub-pixel
+    # position is the median at the nearest pixel, so compare at the re-projected pixel's rounding: ~< 0.1 mm)
+    u, v = proj[0].pixels[0]
+    again = place_annotation((round(u), round(v)), depth_b, cam, POSE_B, undistort=True)
+    assert np.linalg.norm(again.points_world[0] - store.list()[0].points_world[0]) < 0.15
+
+
+def test_feature_synced_pose_used_and_stale_pose_refused(camera):
+    depth = plane_depth(camera, POSE_A)
+    ok = SyncedPose.fixed(POSE_A, t_ns=1234)
+    a = place_annotation((128, 128), depth, camera, ok)
+    assert a.created_t_ns == 1234
+    np.testing.assert_allclose(a.world_from_camera, POSE_A)
+    stale = PoseBuffer("scope").pose_at(0)  # no samples: MISSING
+    with pytest.raises(FrameError, match="MISSING"):
+        place_annotation((128, 128), depth, camera, stale)
+
+
+def test_feature_uncertainty_eq_2_24(camera):
+    depth = plane_depth(camera, POSE_A)
+    d = depth[100, 100]
+    a = place_annotation((100, 100), depth, camera, POSE_A, pixel_error_px=2.0, depth_sigma_mm=1.133)
+    assert a.lateral_mm[0] == pytest.approx(2.0 * d / camera.fx, rel=1e-12)
+    assert a.axial_mm[0] == pytest.approx(1.133)
+    b = place_annotation((100, 100), depth, camera, POSE_A, pixel_error_px=2.0, depth_sigma_mm=1.133, pose_sigma_mm=0.5)
+    assert b.lateral_mm[0] == pytest.approx(np.hypot(2.0 * d / camera.fx, 0.5))
+    assert b.axial_mm[0] == pytest.approx(np.hypot(1.133, 0.5))
+
+
+def test_feature_depth_window_median_rejects_nan_and_outliers():
+    d = np.full((20, 20), 10.0)
+    d[9:12, 9:12] = np.nan
+    d[10, 10] = 10.0
+    d[9, 11] = 500.0  # a spike
+    d[11, 9] = 10.2
+    med, sigma, n = depth_at(d, (10, 10), window=2)
+    assert n == 16 + 3  # the 16 border values of the 5x5 window + 3 finite ones in the NaN block
+    assert med == 10.0 and sigma == 0.0
+    med, sigma, n = depth_at(d, (10.4, 9.6), window=1)  # nearest pixel centre (10, 10); 3 valid of 9
+    assert (med, n) == (10.2, 3) and sigma == pytest.approx(1.4826 * 0.2)
+    assert depth_at(np.full((5, 5), np.nan), (2, 2))[0] != depth_at(np.full((5, 5), np.nan), (2, 2))[0]  # NaN
+    assert np.isnan(depth_at(d, (50, 3))[0])
+
+
+def test_exception_no_depth_or_bad_input(camera):
+    depth = np.full((256, 256), np.nan)
+    with pytest.raises(DataError, match="no valid depth"):
+        place_annotation((10, 10), depth, camera, POSE_A)
+    with pytest.raises(ShapeError, match="pixel"):
+        place_annotation((10, 10, 1), depth, camera, POSE_A)
+    with pytest.raises(FrameError):
+        place_annotation((10, 10), np.ones((256, 256)), camera, np.diag([1.0, 1.0, 2.0, 1.0]))
+
+
+# ---------------------------------------------------------------------- occlusion
+def test_feature_occlusion_test_against_depth(camera):
+    depth_a = plane_depth(camera, POSE_A)
+    a = place_annotation((128, 128), depth_a, camera, POSE_A)
+    depth_b = plane_depth(camera, POSE_B)
+    (pa,) = project_annotations([a], camera, POSE_B, depth_b)
+    assert pa.visible[0]
+    u, v = np.round(pa.pixels[0]).astype(int)
+    occluded = depth_b.copy()
+    occluded[v - 3:v + 4, u - 3:u + 4] = 5.0  # something 5 mm from the lens in front of it
+    (pb,) = project_annotations([a], camera, POSE_B, occluded)
+    assert not pb.visible[0]
+    np.testing.assert_allclose(pb.pixels, pa.pixels)
+    # within tolerance: a surface 0.5 mm nearer than the point still shows it (depth noise)
+    z = (invert_transform(POSE_B) @ np.r_[a.points_world[0], 1.0])[2]
+    near = depth_b.copy()
+    near[v - 1:v + 2, u - 1:u + 2] = z - 0.5
+    assert project_annotations([a], camera, POSE_B, near)[0].visible[0]
+    # behind the camera and outside the image
+    behind = POSE_B @ make_transform(Rotation.from_rotvec([0, np.pi, 0]).as_matrix(), [0, 0, 0])
+    assert not project_annotations([a], camera, behind)[0].visible[0]
+    far_side = POSE_B @ make_transform(Rotation.from_rotvec([0, 1.2, 0]).as_matrix(), [0, 0, 0])
+    assert not project_annotations([a], camera, far_side)[0].visible[0]
+
+
+# ---------------------------------------------------------------------- polylines
+def test_feature_polyline_resampled_at_spacing_on_the_plane(camera):
+    depth = plane_depth(camera, POSE_A)
+    drag = np.stack([np.arange(60, 200, 4), np.full(35, 130)], axis=1).astype(float)
+    line = place_polyline(drag, depth, camera, POSE_A, spacing_mm=1.0, label="resect")
+    assert line.kind.value == "polyline" and line.label == "resect"
+    steps = np.linalg.norm(np.diff(line.points_world, axis=0), axis=1)
+    np.testing.assert_allclose(steps[:-1], 1.0, atol=1e-9)  # a straight image row on a plane is a 3D line
+    assert 0 < steps[-1] <= 1.0 + 1e-9
+    np.testing.assert_allclose(line.points_world @ PLANE_N, PLANE_C, atol=1e-6)
+    first = place_annotation(drag[0], depth, camera, POSE_A).points_world[0]
+    last = place_annotation(drag[-1], depth, camera, POSE_A).points_world[0]
+    np.testing.assert_allclose(line.points_world[0], first, atol=1e-9)
+    np.testing.assert_allclose(line.points_world[-1], last, atol=1e-9)
+    assert line.length_mm == pytest.approx(np.linalg.norm(last - first), rel=1e-9)
+    assert line.depth_mm.shape == (len(line.points_world),) and line.uncertainty_mm.shape == (len(line.points_world), 2)
+    np.testing.assert_array_equal(line.pixels_px, drag)
+
+
+def test_feature_polyline_per_sample_poses_and_invalid_samples(camera):
+    """A drag across frames: each sample with its own pose and depth map; samples without depth skipped."""
+    poses = [POSE_A, POSE_B, POSE_A]
+    maps = [plane_depth(camera, p) for p in poses]
+    maps[1] = maps[1].copy()
+    maps[1][:, :] = np.nan  # middle sample has no depth
+    pix = np.array([[100.0, 100.0], [120.0, 120.0], [150.0, 110.0]])
+    line = place_polyline(pix, maps, camera, poses, spacing_mm=0.5)
+    np.testing.assert_allclose(line.points_world[0], place_annotation(pix[0], maps[0], camera, POSE_A).points_world[0])
+    np.testing.assert_allclose(line.points_world[-1], place_annotation(pix[2], maps[2], camera, POSE_A).points_world[0])
+    with pytest.raises(DataError, match=">= 2"):
+        place_polyline(pix[:2], maps[:2], camera, poses[:2])
+
+
+def test_feature_resample_polyline_keeps_ends():
+    pts = np.array([[0.0, 0, 0], [3.0, 0, 0], [3.0, 4.0, 0]])
+    out, s = resample_polyline(pts, 2.0)
+    np.testing.assert_allclose(s, [0, 2, 4, 6, 7])
+    np.testing.assert_allclose(out, [[0, 0, 0], [2, 0, 0], [3, 1, 0], [3, 3, 0], [3, 4, 0]])
+
+
+# ---------------------------------------------------------------------- store
+def test_feature_store_json_round_trip(camera):
+    depth = plane_depth(camera, POSE_A)
+    store = AnnotationStore(capacity=10)
+    store.add(place_annotation((128, 128), depth, camera, POSE_A, label="polyp", kind="label"))
+    store.add(place_polyline([[50, 60], [90, 60], [120, 80]], depth, camera, POSE_A, spacing_mm=2.0))
+    store.add(Annotation("bare", "point", [[1.0, 2.0, 3.0]]))  # no depth / pose: NaN -> null -> NaN
+    text = store.to_json()
+    doc = json.loads(text)
+    assert doc["format"] == "endoar.annotations/1" and len(doc["annotations"]) == 3
+    back = AnnotationStore.from_json(text)
+    assert [a.id for a in back] == [a.id for a in store]
+    for a, b in zip(store, back):
+        assert a.kind == b.kind and a.label == b.label and a.created_t_ns == b.created_t_ns
+        np.testing.assert_array_equal(a.points_world, b.points_world)
+        np.testing.assert_array_equal(a.depth_mm, b.depth_mm)
+        np.testing.assert_array_equal(a.uncertainty_mm, b.uncertainty_mm)
+        np.testing.assert_array_equal(a.pixels_px, b.pixels_px)
+        np.testing.assert_array_equal(a.world_from_camera, b.world_from_camera)
+    assert back.to_json() == text
+    with pytest.raises(DataError, match="format"):
+        AnnotationStore.from_json('{"format": "other"}')
+    with pytest.raises(DataError, match="JSON"):
+        AnnotationStore.from_json("{nope")
+
+
+def test_feature_store_bounded_remove_and_thread_safe():
+    store = AnnotationStore(capacity=3)
+    for i in range(5):
+        store.add(Annotation(f"a{i}", "point", [[i, 0.0, 0.0]]))
+    assert [a.id for a in store] == ["a2", "a3", "a4"] and store.evicted == 2
+    assert store.remove("a3") and not store.remove("a3") and "a3" not in store
+    with pytest.raises(DataError, match="already"):
+        store.add(Annotation("a4", "point", [[0.0, 0, 0]]))
+    v = store.version
+    store.add(Annotation("a4", "point", [[9.0, 0, 0]]), replace=True)
+    assert store.get("a4").points_world[0, 0] == 9.0 and store.version == v + 1
+
+    big = AnnotationStore(capacity=10_000)
+
+    def worker(k):
+        for i in range(200):
+            big.add(Annotation(f"{k}-{i}", "point", [[k, i, 0.0]]))
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(big) == 1600 and big.version == 1600
+
+
+def test_exception_annotation_shapes():
+    with pytest.raises(ShapeError, match="polyline"):
+        Annotation("x", "polyline", [[0.0, 0, 0]])
+    with pytest.raises(ShapeError, match="exactly 1"):
+        Annotation("x", "point", [[0.0, 0, 0], [1.0, 0, 0]])
+    with pytest.raises(ValueError):
+        Annotation("x", "circle", [[0.0, 0, 0]])
+
+
+# ---------------------------------------------------------------------- on the twin
+def test_feature_anchored_on_the_phantom_wall_with_ray_cast_depth():
+    """Depth from the exact ray caster: placed points lie on the airway wall and stay on it from a new pose."""
+    from endoar.anatomy import make_nasal_phantom
+    from endoar.render.renderer import Renderer
+
+    anatomy = make_nasal_phantom(0, voxel_mm=0.75)
+    cam = CameraModel.from_fov(100.0, (128, 128))
+    cl = anatomy.centreline_mm
+
+    def looking_along(i: int, roll: float = 0.0) -> np.ndarray:
+        z = cl[i + 3] - cl[i - 3]
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        rot = np.stack([x, np.cross(z, x), z], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
+        return make_transform(rot, cl[i])
+
+    with Renderer(anatomy.airway, cam, backend="raycast") as r:
+        pose_a, pose_b = looking_along(30), looking_along(27, roll=0.3)  # ~3 mm back, rolled 17 deg
+        depth_a = r.render_depth(pose_a)
+        depth_b = r.render_depth(pose_b)
+    store = AnnotationStore()
+    for uv in [(64, 64), (40, 75), (90, 50), (70, 100)]:
+        store.add(place_annotation(uv, depth_a, cam, pose_a, window=0))
+    pts = np.array([a.points_world[0] for a in store])
+    assert np.all(anatomy.clearance_mm(pts) < 1e-3)  # on the wall (float32 depth)
+    cam_from_b = invert_transform(pose_b)
+    checked = 0
+    for pa, p in zip(project_annotations(store, cam, pose_b, depth_b), pts):
+        z = (cam_from_b @ np.r_[p, 1.0])[2]
+        u, v = np.round(pa.pixels[0]).astype(int)
+        if not (0 <= u < 128 and 0 <= v < 128):
+            continue
+        assert pa.visible[0]
+        # the surface seen at the annotation's pixel from B is the annotation itself (up to the
+        # half-pixel rounding times the wall slope)
+        assert abs(depth_b[v, u] - z) < 0.05 * z
+        checked += 1
+    assert checked >= 3

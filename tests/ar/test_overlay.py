@@ -1,0 +1,197 @@
+"""Overlay: annotations drawn where they project (sized by distance), structures, target, path rings, HUD, stale state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from endoar.ar.annotations import Annotation
+from endoar.ar.overlay import COLOURS, HudInfo, OverlayLayers, OverlayScene, path_rings, render_overlay, structure_mask
+from endoar.errors import ShapeError
+from endoar.geometry.camera import CameraModel
+from endoar.geometry.transforms import make_transform
+from endoar.pipeline.sync import PoseBuffer, SyncedPose, SyncStatus
+
+GREY = 90
+
+
+@pytest.fixture(scope="module")
+def camera() -> CameraModel:
+    return CameraModel.from_fov(90.0, (257, 257))  # f = 128.5 px, principal point (128, 128)
+
+
+@pytest.fixture
+def frame() -> np.ndarray:
+    return np.full((257, 257, 3), GREY, np.uint8)
+
+
+def _point(pid: str, p) -> Annotation:
+    return Annotation(pid, "point", [p])
+
+
+def _is(img, uv, colour) -> bool:
+    u, v = (int(round(x)) for x in uv)
+    return tuple(int(c) for c in img[v, u]) == tuple(colour)
+
+
+def _stale_pose() -> SyncedPose:
+    buf = PoseBuffer("camera", stale_ms=100.0)
+    buf.add_pose(0, np.eye(4))
+    buf.add_pose(10_000_000, np.eye(4))
+    pose = buf.pose_at(2_000_000_000)
+    assert pose.status is SyncStatus.STALE
+    return pose
+
+
+def test_feature_annotation_drawn_at_projection_and_sized_by_distance(camera, frame):
+    world_from_camera = make_transform(np.eye(3), [5.0, -3.0, 0.0])
+    near = _point("near", [5.0 + 2.0, -3.0 + 1.0, 10.0])  # camera frame (2, 1, 10)
+    far = _point("far", [5.0 - 8.0, -3.0 - 4.0, 40.0])  # camera frame (-8, -4, 40)
+    out = render_overlay(frame, camera, SyncedPose.fixed(world_from_camera), annotations=[near, far],
+                         layers=OverlayLayers(hud=False))
+    col = COLOURS["annotation"]
+    for p_cam in ([2.0, 1.0, 10.0], [-8.0, -4.0, 40.0]):
+        uv = camera.project([p_cam])[0]
+        assert _is(out, uv, col)
+    # disc radius = f * 0.75 mm / distance (the projected sphere), measured from the changed pixels
+    # (fill, 1 px outline and anti-aliasing: about half a pixel more than the radius)
+    mask = np.any(out != GREY, axis=2)
+    for p_cam in ([2.0, 1.0, 10.0], [-8.0, -4.0, 40.0]):
+        uv = camera.project([p_cam])[0]
+        r_expected = np.clip(camera.fx * 0.75 / np.linalg.norm(p_cam), 2, 30)
+        yy, xx = np.mgrid[0:257, 0:257]
+        blob = mask & (np.hypot(xx - uv[0], yy - uv[1]) < 2 * r_expected + 3)
+        r_measured = np.sqrt(blob.sum() / np.pi)
+        assert r_measured == pytest.approx(r_expected + 0.5, abs=0.8)
+    assert tuple(out[5, 250]) == (GREY,) * 3  # untouched elsewhere
+
+
+def test_feature_stale_state_banner_and_no_overlay(camera, frame):
+    a = _point("a", [0.0, 0.0, 10.0])
+    sphere = trimesh.creation.icosphere(3, radius=3.0)
+    sphere.apply_translation([0.0, 0.0, 20.0])
+    scene = OverlayScene(structures={"carotid_left": sphere})
+    stale = _stale_pose()
+    out = render_overlay(frame, camera, stale, annotations=[a], scene=scene)
+    red = COLOURS["stale"]
+    assert _is(out, (128, 2), red)  # banner at the top
+    assert _is(out, (1, 200), red) and _is(out, (255, 200), red) and _is(out, (128, 255), red)  # border
+    assert tuple(out[128, 128]) == (GREY,) * 3  # neither the annotation nor the structure drawn
+    # nothing at all from the pose: identical to an overlay with no content
+    empty = render_overlay(frame, camera, stale)
+    np.testing.assert_array_equal(out, empty)
+    missing = render_overlay(frame, camera, None, annotations=[a])
+    assert _is(missing, (128, 2), red) and tuple(missing[128, 128]) == (GREY,) * 3
+    ok = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), annotations=[a])
+    assert not _is(ok, (128, 2), red) and _is(ok, (128, 128), COLOURS["annotation"])
+
+
+def test_feature_structure_silhouette_matches_analytic_sphere(camera):
+    radius, dist = 4.0, 25.0
+    sphere = trimesh.creation.icosphere(4, radius=radius)
+    sphere.apply_translation([0.0, 0.0, dist])
+    mask = structure_mask(sphere, camera, np.eye(4))
+    # a sphere on the optical axis projects to a disc of radius f tan(asin(R / D))
+    r_px = camera.fx * np.tan(np.arcsin(radius / dist))
+    yy, xx = np.mgrid[0:257, 0:257]
+    disc = np.hypot(xx - 128, yy - 128) <= r_px
+    iou = (mask & disc).sum() / (mask | disc).sum()
+    assert iou > 0.98
+    assert abs(mask.sum() - disc.sum()) / disc.sum() < 0.02
+
+
+def test_feature_structures_filled_outlined_target_highlighted(camera, frame):
+    carotid = trimesh.creation.icosphere(3, radius=3.0)
+    carotid.apply_translation([-8.0, 0.0, 30.0])
+    target = trimesh.creation.icosphere(3, radius=3.0)
+    target.apply_translation([8.0, 0.0, 30.0])
+    world_from_model = make_transform(np.eye(3), [0.0, 0.0, 5.0])  # model shifted 5 mm forward in the world
+    scene = OverlayScene(structures={"carotid_left": carotid, "target": target}, world_from_model=world_from_model)
+    layers = OverlayLayers(hud=False, labels=False)
+    out = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), scene=scene, layers=layers)
+    c_uv = camera.project([[-8.0, 0.0, 35.0]])[0]
+    t_uv = camera.project([[8.0, 0.0, 35.0]])[0]
+
+    def blended(colour, alpha):
+        return tuple(int(x) for x in np.clip((1 - alpha) * np.float32(GREY) + alpha * np.float32(colour), 0, 255))
+
+    assert _is(out, c_uv, blended(COLOURS["carotid"], layers.structure_alpha))
+    assert _is(out, t_uv, blended(COLOURS["target"], layers.target_alpha))
+    # toggles
+    off = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), scene=scene,
+                         layers=OverlayLayers(hud=False, structures=False, labels=False))
+    assert tuple(off[int(round(c_uv[1])), int(round(c_uv[0]))]) == (GREY,) * 3
+    assert _is(off, t_uv, blended(COLOURS["target"], layers.target_alpha))  # the target is its own layer
+
+
+def test_feature_path_rings_project_to_circles(camera, frame):
+    path = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 60.0]])  # straight ahead along the optical axis
+    rings = path_rings(path, radius_mm=3.0, spacing_mm=10.0)
+    np.testing.assert_allclose(rings[0][:, 2], 10.0)
+    np.testing.assert_allclose(np.linalg.norm(rings[0][:, :2], axis=1), 3.0)
+    scene = OverlayScene(path_model=path, ring_radius_mm=3.0, ring_spacing_mm=10.0)
+    out = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), scene=scene, layers=OverlayLayers(hud=False))
+    col = np.array(COLOURS["path"])
+    r1 = camera.fx * 3.0 / 10.0  # first ring at z = 10 mm: radius f r / z = 38.6 px
+    # the ring passes through (cx + r1, cy); anti-aliased, so look for a near-path colour within 1 px
+    patch = out[127:130, int(128 + r1) - 1:int(128 + r1) + 2].reshape(-1, 3).astype(int)
+    assert np.min(np.abs(patch - col).sum(axis=1)) < 60
+    # and not between the rings
+    assert tuple(out[128, int(128 + 0.75 * r1)]) == (GREY,) * 3  # between ring 1 (38.6 px) and ring 2 (19.3 px)
+    # a surface nearer than the rings (depth 5 mm everywhere) hides them
+    hidden = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), scene=scene, layers=OverlayLayers(hud=False),
+                            depth_mm=np.full((257, 257), 5.0))
+    np.testing.assert_array_equal(hidden, frame)
+
+
+def test_feature_occluded_annotation_drawn_faint(camera, frame):
+    a = _point("a", [0.0, 0.0, 20.0])
+    depth = np.full((257, 257), 8.0)  # the wall is 8 mm away: the annotation is behind it
+    out = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), annotations=[a], depth_mm=depth,
+                         layers=OverlayLayers(hud=False))
+    assert not np.any(np.all(out == COLOURS["annotation"], axis=2))  # not drawn as visible
+    assert tuple(out[128, 128]) == (GREY,) * 3  # outline only, hollow
+    assert np.any(out != GREY)
+    hidden_off = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), annotations=[a], depth_mm=depth,
+                                layers=OverlayLayers(hud=False, hidden_annotations=False))
+    np.testing.assert_array_equal(hidden_off, frame)
+
+
+def test_feature_polyline_and_label_drawn(camera, frame):
+    line = Annotation("l", "polyline", [[-5.0, 0.0, 20.0], [5.0, 0.0, 20.0]])
+    lab = Annotation("t", "label", [[0.0, 5.0, 20.0]], label="polyp")
+    out = render_overlay(frame, camera, SyncedPose.fixed(np.eye(4)), annotations=[line, lab],
+                         layers=OverlayLayers(hud=False))
+    col = COLOURS["annotation"]
+    for x in (-4.0, 0.0, 4.0):
+        assert _is(out, camera.project([[x, 0.0, 20.0]])[0], col)
+    u, v = camera.project([[0.0, 5.0, 20.0]])[0]
+    text_region = out[int(v) - 8:int(v) + 8, int(u) + 6:int(u) + 50]
+    assert np.any(np.all(text_region == col, axis=2))  # label text right of the marker
+
+
+def test_feature_hud_shows_status(camera, frame):
+    pose = SyncedPose.fixed(np.eye(4))
+    hud = HudInfo(latency_ms=110.0, fps=30.0, warnings=("scope: DANGER carotid_left 1.2 mm",), level="DANGER")
+    with_hud = render_overlay(frame, camera, pose, hud=hud)
+    without = render_overlay(frame, camera, pose, layers=OverlayLayers(hud=False))
+    np.testing.assert_array_equal(without, frame)
+    region = with_hud[:80, :200]
+    assert np.any(np.all(region == COLOURS["ok"], axis=2))  # "TRACKING OK" in green
+    assert np.any(np.all(region == COLOURS["danger"], axis=2))  # the warning line in red
+
+
+def test_exception_shapes(camera):
+    with pytest.raises(ShapeError, match="image"):
+        render_overlay(np.zeros((10, 10, 3), np.uint8), camera, None)
+    with pytest.raises(ShapeError, match="depth_mm"):
+        render_overlay(np.zeros((257, 257, 3), np.uint8), camera, SyncedPose.fixed(np.eye(4)), depth_mm=np.ones((3, 3)))
+    with pytest.raises(ValueError, match="structure_alpha"):
+        OverlayLayers(structure_alpha=2.0)
+
+
+def test_smoke_grey_input_and_scene_from_phantom_like(camera):
+    grey = np.full((257, 257), 50, np.uint8)
+    out = render_overlay(grey, camera, SyncedPose.fixed(np.eye(4)))
+    assert out.shape == (257, 257, 3) and out.dtype == np.uint8
