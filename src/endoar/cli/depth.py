@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from enum import Enum
 from pathlib import Path
 from typing import List, Optional
@@ -99,6 +100,8 @@ def train(
                          seed=seed, width=width, net_depth=net_depth, generator=generator, augment=augment,
                          invalid=invalid.value, checkpoint_every=checkpoint_every, resume=resume,
                          progress=progress and not as_json, threads=threads)
+    if result.world_size > 1 and int(os.environ.get("RANK", "0")) != 0:
+        return  # under torchrun only rank 0 reports
     emit(result.to_dict(), as_json, title="depth train")
 
 

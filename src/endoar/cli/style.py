@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import List, Optional
 
@@ -86,4 +87,6 @@ def train(
                          seed=seed, width=width, n_blocks=blocks, disc_width=disc_width, cycle=cycle, identity=identity,
                          real_fraction=real_fraction, checkpoint_every=checkpoint_every, resume=resume,
                          progress=progress and not as_json, threads=threads)
+    if result.world_size > 1 and int(os.environ.get("RANK", "0")) != 0:
+        return  # under torchrun only rank 0 reports
     emit(result.to_dict(), as_json, title="style train")
