@@ -9,9 +9,12 @@ OUT ?= out/demo
 
 $(STAMP): pyproject.toml
 	@# Mesa's software EGL for the headless GL renderer (the renderer falls back to ray casting without it)
-	-@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = "0" ] && ! ldconfig -p | grep -q libEGL_mesa; then \
-		(apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri) >/dev/null 2>&1 \
-		|| echo "warning: could not install Mesa EGL; rendering will use the ray-cast backend"; fi
+	@# and Debian's Chromium for the browser-UI test (Playwright drives /usr/bin/chromium; no browser download)
+	-@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = "0" ]; then \
+		pkgs=""; ldconfig -p | grep -q libEGL_mesa || pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri"; \
+		[ -x /usr/bin/chromium ] || pkgs="$$pkgs chromium"; \
+		if [ -n "$$pkgs" ]; then (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$pkgs) >/dev/null 2>&1 \
+		|| echo "warning: could not install $$pkgs; rendering uses ray casting, the browser test skips"; fi; fi
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[all,dev]"

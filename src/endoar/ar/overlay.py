@@ -213,7 +213,8 @@ def _to_camera(points: np.ndarray, camera_from_x: np.ndarray) -> np.ndarray:
 
 
 def _fixed(pix: np.ndarray) -> np.ndarray:
-    return np.round(pix * _SCALE).astype(np.int32)
+    """Fixed-point pixels for cv2's `shift`; NaN (not drawn by the callers) -> 0, far-off points clipped."""
+    return np.round(np.clip(np.nan_to_num(pix, nan=0.0), -1e6, 1e6) * _SCALE).astype(np.int32)
 
 
 def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, distort: bool = False,

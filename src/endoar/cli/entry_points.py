@@ -68,6 +68,18 @@ def _register_subapps() -> None:
         app.add_typer(style.app, name="style")
     except ImportError as exc:  # pragma: no cover - only while a layer is missing
         logger.debug("style commands unavailable: %s", exc)
+    try:
+        from endoar.cli import ar
+
+        app.add_typer(ar.app, name="ar")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("ar commands unavailable: %s", exc)
+    try:  # the browser UI (its FastAPI / uvicorn imports stay inside the command)
+        from endoar.cli import serve
+
+        app.command("serve")(serve.serve)
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("serve command unavailable: %s", exc)
 
 
 _register_subapps()

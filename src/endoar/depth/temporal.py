@@ -127,6 +127,7 @@ def _warp(depth_src, camera, dst_from_src, rays, refine: int) -> tuple[np.ndarra
     idx, z, uv = idx[ok], z[ok], uv[ok]
     order = np.argsort(z, kind="stable")
     idx, z, uv = idx[order], z[order], uv[order]
+    uv = np.clip(uv, -2.0, max(w, h) + 2.0)  # far outside stays outside, and fits int64
     u0, v0 = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
     cand_lin, cand_k = [], []
     for du in (0, 1):

@@ -1,0 +1,428 @@
+"""A self-contained live AR session on the digital twin, for the browser UI (`endoar serve`).
+
+`LiveSession` renders the twin along a looping centreline fly-through (forward then back, so the
+motion is continuous), anchors annotations from clicks / drags and draws the augmented view with
+`endoar.ar.overlay.render_overlay`. It does not use the full threaded pipeline: it is the UI's own
+small loop, one background thread at `fps`, that keeps only the latest encoded frame.
+
+Depth: the ORACLE depth, i.e. the twin's true z-depth map of the frame (`TwinFrame.depth_mm`), not a
+network prediction; pose: the twin's true camera pose (`SyncedPose.fixed`, status OK, age 0 at
+capture). So an annotation placed here lands exactly on the airway wall; what the UI demonstrates is
+the anchoring / re-projection / drawing path, not depth error.
+
+Pixels: the twin renders the raw (distorted) endoscope image, so clicks arrive as raw pixels
+(u right, v down, pixel centre = integer coordinates) and are placed with `undistort=True`; the
+overlay projects with `distort=True`. A click is snapped to the nearest pixel centre, where the
+depth map is defined (with oracle depth and window 0 the point is then on the surface up to the
+renderer's precision).
+
+A click names the frame the user saw (`frame`): the session keeps the depth and pose of its last
+`history` frames and places the annotation with that frame's, falling back to the latest one.
+"""
+
+from __future__ import annotations
+
+import base64
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from endoar.ar.annotations import AnnotationStore, place_annotation, place_polyline, project_annotations
+from endoar.ar.guidance import GuidanceMonitor
+from endoar.ar.overlay import HudInfo, OverlayLayers, OverlayScene, render_overlay
+from endoar.errors import DataError, ShapeError
+from endoar.geometry.transforms import invert_transform
+from endoar.pipeline.records import now_ns
+from endoar.pipeline.sync import SyncedPose
+
+__all__ = ["LiveFrame", "LiveSession", "UI_LAYERS"]
+
+logger = logging.getLogger(__name__)
+
+#: The layer toggles the UI offers -> the OverlayLayers fields each one switches.
+UI_LAYERS: dict[str, tuple[str, ...]] = {
+    "annotations": ("annotations", "labels", "hidden_annotations"),
+    "structures": ("structures", "target"),
+    "path": ("path",),
+    "hud": ("hud",),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class LiveFrame:
+    """One displayed frame.
+
+    Attributes:
+        index: frame number (increasing).
+        t_ns: capture (render start) time, host monotonic ns.
+        trajectory_index: index into the looping trajectory.
+        world_from_camera: (4, 4) float64 true camera pose, mm, world = anatomy model frame.
+        depth_mm: (h, w) float32 oracle z-depth, mm, NaN invalid.
+        image: (h, w, 3) uint8 RGB raw twin image (no overlay).
+        encoded: the augmented frame, encoded (`mime`).
+        mime: "image/jpeg" or "image/png".
+        latency_ms: capture to encoded overlay, ms.
+        guidance: GuidanceReport.to_dict() of the frame.
+        layers: the UI layer toggles the overlay was drawn with.
+    """
+
+    index: int
+    t_ns: int
+    trajectory_index: int
+    world_from_camera: np.ndarray
+    depth_mm: np.ndarray
+    image: np.ndarray
+    encoded: bytes
+    mime: str
+    latency_ms: float
+    guidance: dict = field(default_factory=dict)
+    layers: dict = field(default_factory=dict)
+
+    @property
+    def pose(self) -> SyncedPose:
+        return SyncedPose.fixed(self.world_from_camera, t_ns=self.t_ns)
+
+    def b64(self) -> str:
+        return base64.b64encode(self.encoded).decode("ascii")
+
+
+class LiveSession:
+    """The twin, a looping fly-through, an annotation store and the overlay (module docstring).
+
+    Args:
+        scene: twin scene name ("nasal" or "iladder").
+        image_size: (width, height) px.
+        fps: target frame rate of the background loop, Hz (0.5-60).
+        speed_mm_s: scope speed along the centreline, mm/s.
+        seed: twin seed.
+        image_format: "jpeg" or "png" for the streamed frames.
+        backend: renderer backend ("auto", "gl", "raycast").
+        history: frames whose depth and pose are kept for placing clicks on the frame the user saw.
+        triplanar_period_s: the tri-planar views are recomputed at most this often, s.
+        ct_spacing_mm: voxel size of the CT-like volume, mm.
+        start_fraction, end_fraction: stretch of the centreline flown, fractions in [0, 1].
+    """
+
+    def __init__(self, scene: str = "nasal", image_size=(256, 256), *, fps: float = 8.0, speed_mm_s: float = 3.0,
+                 seed: int = 0, image_format: str = "jpeg", backend: str = "auto", history: int = 64,
+                 triplanar_period_s: float = 1.0, ct_spacing_mm: float = 1.0, start_fraction: float = 0.05,
+                 end_fraction: float = 0.6) -> None:
+        from endoar.twin import TwinScene
+        from endoar.twin.trajectories import centreline_flythrough
+
+        if not 0.5 <= float(fps) <= 60.0:
+            raise ValueError(f"fps: expected a rate in [0.5, 60] Hz, got {fps}")
+        if image_format not in ("jpeg", "png"):
+            raise ValueError(f"image_format: expected 'jpeg' or 'png', got {image_format!r}")
+        w, h = (int(v) for v in image_size)
+        self.fps = float(fps)
+        self.image_format = image_format
+        self.twin = TwinScene.named(scene, seed=seed, image_size=(w, h), backend=backend)
+        self.camera = self.twin.camera
+        self.anatomy = self.twin.anatomy
+        traj = centreline_flythrough(self.anatomy, speed_mm_s=speed_mm_s, rate_hz=self.fps,
+                                     start_fraction=start_fraction, end_fraction=end_fraction, seed=seed)
+        poses = np.asarray(traj.world_from_camera)
+        # forward then back: a continuous loop (the turn-around frames are the two ends)
+        self.poses = np.concatenate([poses, poses[-2:0:-1]]) if len(poses) > 2 else poses
+        self.store = AnnotationStore()
+        self.overlay_scene = OverlayScene.from_anatomy(self.anatomy)
+        self.monitor = GuidanceMonitor(self.anatomy)
+        self.layers = OverlayLayers()
+        self.triplanar_period_s = float(triplanar_period_s)
+        self._ct_spacing_mm = float(ct_spacing_mm)
+        self._volume = None
+        self._triplanar: tuple[float, dict[str, bytes]] | None = None
+        self._history: OrderedDict[int, LiveFrame] = OrderedDict()
+        self._history_len = max(1, int(history))
+        self._lock = threading.RLock()
+        self._render_lock = threading.Lock()
+        self._new_frame = threading.Condition(self._lock)
+        self._latest: LiveFrame | None = None
+        self._index = -1
+        self._traj_index = -1
+        self._paused = False
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._frame_times: list[float] = []
+        self._overlay_version = 0
+        self.dropped = 0
+
+    # ------------------------------------------------------------------ loop
+    def start(self) -> None:
+        """Start the background render loop (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="endoar-live-session", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the loop and wait for it (bounded)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self.twin.close()
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                self.step()
+            except Exception:  # keep the UI alive; the error is in the log
+                logger.exception("live session: frame failed")
+            self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    def set_paused(self, paused: bool) -> None:
+        """Pause (the scope stops; the overlay still redraws on changes) or resume."""
+        self._paused = bool(paused)
+
+    def step(self, advance: bool = True) -> LiveFrame:
+        """Render the next frame (the same pose again while paused or with `advance` False) with its
+        overlay; returns it."""
+        with self._render_lock:
+            with self._lock:
+                advance = (advance and not self._paused) or self._latest is None
+                if advance:
+                    self._traj_index = (self._traj_index + 1) % len(self.poses)
+                traj_index = self._traj_index
+                previous = self._latest
+            t_ns = now_ns()
+            if advance or previous is None:
+                pose = self.poses[traj_index]
+                tf = self.twin.render(pose, frame_index=traj_index, styles=("endoscopic",))
+                image, depth, pose = tf.rgb["endoscopic"], tf.depth_mm, np.asarray(tf.world_from_camera)
+            else:
+                image, depth, pose = previous.image, previous.depth_mm, previous.world_from_camera
+            return self._compose(image, depth, pose, traj_index, t_ns)
+
+    def _compose(self, image, depth, world_from_camera, traj_index: int, t_ns: int) -> LiveFrame:
+        pose = SyncedPose.fixed(world_from_camera, t_ns=t_ns)
+        report = self.monitor.evaluate_pose(pose, source="scope")
+        with self._lock:
+            fps = self._fps()
+            layers = self.layers
+            toggles = self.layer_toggles()
+        hud = HudInfo(latency_ms=self._last_latency_ms(), fps=fps, warnings=(report.message,),
+                      level=report.level.value)
+        out = render_overlay(image, self.camera, pose, annotations=self.store, scene=self.overlay_scene,
+                             depth_mm=depth, layers=layers, hud=hud, distort=True)
+        encoded, mime = self._encode(out)
+        latency_ms = (now_ns() - t_ns) / 1e6
+        with self._lock:
+            self._index += 1
+            frame = LiveFrame(self._index, t_ns, traj_index, np.asarray(world_from_camera), depth, image, encoded,
+                              mime, latency_ms, report.to_dict(), toggles)
+            self._latest = frame
+            self._history[frame.index] = frame
+            while len(self._history) > self._history_len:
+                self._history.popitem(last=False)
+            self._frame_times.append(time.perf_counter())
+            self._frame_times = self._frame_times[-30:]
+            self._new_frame.notify_all()
+        return frame
+
+    def _encode(self, rgb: np.ndarray) -> tuple[bytes, str]:
+        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        if self.image_format == "png":
+            ok, buf = cv2.imencode(".png", bgr)
+            mime = "image/png"
+        else:
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            mime = "image/jpeg"
+        if not ok:  # pragma: no cover - OpenCV failure
+            raise DataError("frame: image encoding failed")
+        return buf.tobytes(), mime
+
+    def _fps(self) -> float:
+        t = self._frame_times
+        if len(t) < 2 or t[-1] <= t[0]:
+            return float("nan")
+        return (len(t) - 1) / (t[-1] - t[0])
+
+    def _last_latency_ms(self) -> float:
+        f = self._latest
+        return f.latency_ms if f is not None else float("nan")
+
+    def latest(self) -> LiveFrame | None:
+        with self._lock:
+            return self._latest
+
+    def wait_frame(self, after_index: int, timeout_s: float) -> LiveFrame | None:
+        """The latest frame once its index exceeds `after_index` (None on timeout)."""
+        deadline = time.monotonic() + timeout_s
+        with self._new_frame:
+            while self._latest is None or self._latest.index <= after_index:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._new_frame.wait(left)
+            return self._latest
+
+    def _frame_for(self, index: int | None) -> LiveFrame:
+        with self._lock:
+            if index is not None and int(index) in self._history:
+                return self._history[int(index)]
+            if self._latest is None:
+                raise DataError("frame: no frame rendered yet")
+            return self._latest
+
+    def _refresh(self) -> None:
+        """Redraw the overlay at once while paused (the loop redraws anyway when running)."""
+        if self._paused or self._thread is None:
+            self.step(advance=False)
+
+    # ------------------------------------------------------------------ annotations
+    def _pixel(self, u: float, v: float, name: str = "pixel") -> np.ndarray:
+        w, h = self.camera.image_size
+        if not (np.isfinite(u) and np.isfinite(v)):
+            raise ShapeError(f"{name}: expected finite (u, v), got ({u}, {v})")
+        if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+            raise ShapeError(f"{name}: expected u in [-0.5, {w - 0.5}] and v in [-0.5, {h - 0.5}] px, got ({u}, {v})")
+        return np.clip(np.floor(np.array([u, v], dtype=np.float64) + 0.5), 0, [w - 1, h - 1])
+
+    def click(self, u: float, v: float, frame: int | None = None, label: str = ""):
+        """Place a point annotation at raw pixel (u, v) of frame `frame` (default the latest).
+
+        Returns:
+            The Annotation. Raises DataError where the pixel has no valid depth.
+        """
+        f = self._frame_for(frame)
+        px = self._pixel(float(u), float(v))
+        ann = place_annotation(px, f.depth_mm, self.camera, f.pose, kind="label" if label else "point", label=label,
+                               window=0, pixel_error_px=0.5, t_ns=f.t_ns, undistort=True)
+        self.store.add(ann)
+        logger.info("annotation %s at (%.0f, %.0f) of frame %d: %s mm", ann.id, px[0], px[1], f.index,
+                    np.round(ann.points_world[0], 2).tolist())
+        self._refresh()
+        return ann
+
+    def drag(self, points: Sequence[Sequence[float]], frames: Sequence[int] | None = None, spacing_mm: float = 0.5):
+        """Place a polyline from drag samples (raw pixels), each with its own frame's depth and pose.
+
+        Args:
+            points: (N, 2) drag samples, px, N >= 2.
+            frames: (N,) frame index of each sample (default: the latest frame for all).
+            spacing_mm: resampling spacing of the 3D curve, mm.
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+            raise ShapeError(f"points: expected (N >= 2, 2) pixels, got shape {pts.shape}")
+        if frames is not None and len(frames) != len(pts):
+            raise ShapeError(f"frames: expected {len(pts)} frame indices (one per point), got {len(frames)}")
+        fs = [self._frame_for(None if frames is None else frames[i]) for i in range(len(pts))]
+        px = np.stack([self._pixel(float(u), float(v), f"points[{i}]") for i, (u, v) in enumerate(pts)])
+        ann = place_polyline(px, [f.depth_mm for f in fs], self.camera, [f.pose for f in fs], window=0,
+                             spacing_mm=spacing_mm, pixel_error_px=0.5, undistort=True)
+        self.store.add(ann)
+        self._refresh()
+        return ann
+
+    def remove(self, annotation_id: str) -> bool:
+        ok = self.store.remove(annotation_id)
+        if ok:
+            self._refresh()
+        return ok
+
+    def set_layers(self, **toggles: bool) -> dict[str, bool]:
+        """Switch UI layers on / off (`UI_LAYERS` keys); returns the current toggles."""
+        bad = sorted(set(toggles) - set(UI_LAYERS))
+        if bad:
+            raise ValueError(f"layers: unknown layer(s) {bad}, expected some of {sorted(UI_LAYERS)}")
+        changes = {}
+        for key, value in toggles.items():
+            for fld in UI_LAYERS[key]:
+                changes[fld] = bool(value)
+        with self._lock:
+            self.layers = replace(self.layers, **changes)
+        self._refresh()
+        return self.layer_toggles()
+
+    def layer_toggles(self) -> dict[str, bool]:
+        with self._lock:
+            return {key: bool(getattr(self.layers, flds[0])) for key, flds in UI_LAYERS.items()}
+
+    def projected(self, frame: LiveFrame | None = None) -> dict[str, dict]:
+        """Where each annotation lies in `frame` (default the latest): pixels (raw) and visibility."""
+        f = frame or self.latest()
+        if f is None:
+            return {}
+        out = {}
+        for p in project_annotations(self.store, self.camera, f.world_from_camera, f.depth_mm, distort=True):
+            out[p.id] = {"pixels_px": np.where(np.isfinite(p.pixels), p.pixels, -1.0).round(2).tolist(),
+                         "visible": p.visible.tolist()}
+        return out
+
+    # ------------------------------------------------------------------ tri-planar
+    def triplanar_png(self, force: bool = False) -> dict[str, bytes]:
+        """Axial / coronal / sagittal PNGs through the scope tip (recomputed at most every period)."""
+        from endoar.ar.triplanar import ct_volume_from_anatomy, triplanar_views
+
+        now = time.monotonic()
+        with self._lock:
+            cached = self._triplanar
+        if cached is not None and not force and now - cached[0] < self.triplanar_period_s:
+            return cached[1]
+        if self._volume is None:
+            self._volume = ct_volume_from_anatomy(self.anatomy, self._ct_spacing_mm)
+        f = self.latest()
+        tip = f.world_from_camera[:3, 3] if f is not None else self.poses[0][:3, 3]
+        views = triplanar_views(self._volume, tip, scale=3)
+        pngs = {}
+        for name, img in views.items():
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            pngs[name] = buf.tobytes()
+        with self._lock:
+            self._triplanar = (now, pngs)
+        return pngs
+
+    # ------------------------------------------------------------------ state
+    def state(self, frame: LiveFrame | None = None) -> dict:
+        """JSON-ready state of `frame` (default the latest): annotations, tracking status, pose age,
+        latency, fps, warnings, layers, and where each annotation projects in that frame."""
+        f = frame or self.latest()
+        fps = self._fps()
+        status = "NO FRAME"
+        age_ms = None
+        tip = None
+        if f is not None:
+            status = f.pose.status.value
+            age_ms = (now_ns() - f.t_ns) / 1e6
+            tip = f.world_from_camera[:3, 3].round(3).tolist()
+        g = f.guidance if f is not None else {}
+        return {
+            "frame": None if f is None else f.index,
+            "trajectory_index": None if f is None else f.trajectory_index,
+            "trajectory_length": len(self.poses),
+            "paused": self._paused,
+            "status": status,
+            "pose_age_ms": age_ms,
+            "latency_ms": None if f is None else round(f.latency_ms, 2),
+            "fps": None if not np.isfinite(fps) else round(fps, 2),
+            "depth_source": "oracle (twin ground truth)",
+            "tip_world_mm": tip,
+            "warnings": {"level": g.get("level", "UNKNOWN"), "message": g.get("message", ""),
+                         "nearest": g.get("nearest"), "nearest_mm": g.get("nearest_mm")},
+            "layers": f.layers if f is not None else self.layer_toggles(),
+            "image_size": list(self.camera.image_size),
+            "annotations": [a.to_dict() for a in self.store.list()],
+            "projected": self.projected(f),
+        }
+
+    def camera_from_world(self, frame: LiveFrame) -> np.ndarray:
+        return invert_transform(frame.world_from_camera)

@@ -1,0 +1,146 @@
+// endoar live AR page: plain JS, no bundler.
+"use strict";
+(function () {
+  const params = new URLSearchParams(location.search);
+  const token = params.get("token") || "";
+  const q = (extra) => { const p = new URLSearchParams(extra || {}); if (token) p.set("token", token); const s = p.toString(); return s ? "?" + s : ""; };
+  const headers = { "Content-Type": "application/json" };
+  if (token) headers["X-Endoar-Token"] = token;
+  const $ = (id) => document.getElementById(id);
+  const view = $("view"), sketch = $("sketch");
+  const ctx = view.getContext("2d", { willReadFrequently: true }), sctx = sketch.getContext("2d");
+  let toggledAt = -1e9, shownFrame = -1, pending = null, decoding = false, lastState = null, receivedAt = 0, annIds = "";
+  window.endoar = { framesShown: 0, lastFrame: -1, state: null, shownState: null };
+
+  function msg(text) { $("message").textContent = text || ""; }
+
+  async function api(method, path, body) {
+    const r = await fetch(path + q(), { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+    const data = await r.json().catch(() => ({}));
+    if (!r.ok) { msg(`${method} ${path}: ${r.status} ${typeof data.detail === "string" ? data.detail : JSON.stringify(data.detail)}`); return null; }
+    msg("");
+    return data;
+  }
+
+  // ------------------------------------------------------------------ frames (latest only)
+  function showNext() {
+    if (decoding || !pending) return;
+    const m = pending; pending = null; decoding = true;
+    const img = new Image();
+    img.onload = () => {
+      if (view.width !== img.width || view.height !== img.height) {
+        view.width = sketch.width = img.width; view.height = sketch.height = img.height;
+      }
+      ctx.drawImage(img, 0, 0);
+      shownFrame = m.frame; window.endoar.framesShown += 1; window.endoar.lastFrame = m.frame; window.endoar.shownState = m.state;
+      decoding = false; showNext();
+    };
+    img.onerror = () => { decoding = false; showNext(); };
+    img.src = `data:${m.mime};base64,${m.data}`;
+    updateState(m.state);
+  }
+
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(`${proto}//${location.host}/ws${q()}`);
+    ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
+    ws.onclose = () => { $("conn").textContent = "disconnected"; $("conn").className = "badge bad"; setTimeout(connect, 1000); };
+    ws.onmessage = (ev) => {
+      const m = JSON.parse(ev.data);
+      if (m.type !== "frame") return;
+      receivedAt = performance.now();
+      pending = m;  // a newer frame replaces one not yet shown: drop, never queue
+      showNext();
+    };
+  }
+
+  // ------------------------------------------------------------------ state panel
+  function fmt(x, unit, digits) { return x === null || x === undefined ? "-" : `${Number(x).toFixed(digits === undefined ? 0 : digits)} ${unit}`; }
+
+  function updateState(s) {
+    lastState = s; window.endoar.state = s;
+    $("m-frame").textContent = `${s.frame} (${s.trajectory_index}/${s.trajectory_length})${s.paused ? " paused" : ""}`;
+    $("m-status").textContent = s.status;
+    $("status").textContent = `tracking ${s.status}`;
+    $("status").className = "badge " + (s.status === "OK" ? "ok" : "bad");
+    $("m-latency").textContent = fmt(s.latency_ms, "ms", 1);
+    $("m-fps").textContent = fmt(s.fps, "Hz", 1);
+    $("m-depth").textContent = s.depth_source;
+    const w = s.warnings || {};
+    $("m-warning").textContent = w.message || "-";
+    $("warning").textContent = `${w.level}${w.nearest ? " " + w.nearest + " " + fmt(w.nearest_mm, "mm", 1) : ""}`;
+    $("warning").className = "badge " + String(w.level || "").toLowerCase();
+    $("pause").textContent = s.paused ? "Resume" : "Pause";
+    if (performance.now() - toggledAt > 1500) {  // frames drawn before a toggle still carry the old layers
+      for (const box of document.querySelectorAll("input[data-layer]")) box.checked = !!s.layers[box.dataset.layer];
+    }
+    const ids = s.annotations.map((a) => a.id).join(",");
+    if (ids !== annIds) { annIds = ids; renderList(s.annotations); }
+  }
+
+  function renderList(items) {
+    const ul = $("annotations"); ul.textContent = "";
+    for (const a of items) {
+      const li = document.createElement("li"); li.dataset.id = a.id;
+      const p = a.points_world[0].map((x) => x.toFixed(1)).join(", ");
+      li.textContent = `${a.kind} ${a.id} [${p}] mm${a.kind === "polyline" ? ` (${a.points_world.length} pts)` : ""}`;
+      const del = document.createElement("button"); del.textContent = "delete";
+      del.onclick = () => api("DELETE", `/api/annotations/${a.id}`);
+      li.appendChild(del); ul.appendChild(li);
+    }
+    $("count").textContent = String(items.length);
+  }
+
+  setInterval(() => {  // pose age keeps growing between frames
+    if (!lastState || lastState.pose_age_ms === null) return;
+    const age = lastState.pose_age_ms + (performance.now() - receivedAt);
+    $("m-age").textContent = fmt(age, "ms");
+    $("m-shown").textContent = fmt(lastState.pose_age_ms, "ms");
+  }, 100);
+
+  // ------------------------------------------------------------------ click / drag
+  function toPixel(ev) {
+    const r = view.getBoundingClientRect();
+    return [(ev.clientX - r.left) * view.width / r.width - 0.5, (ev.clientY - r.top) * view.height / r.height - 0.5];
+  }
+  let drag = null;
+  view.addEventListener("pointerdown", (ev) => {
+    view.setPointerCapture(ev.pointerId);
+    drag = { x: ev.clientX, y: ev.clientY, moved: false, points: [toPixel(ev)], frames: [shownFrame] };
+  });
+  view.addEventListener("pointermove", (ev) => {
+    if (!drag) return;
+    if (Math.hypot(ev.clientX - drag.x, ev.clientY - drag.y) > 4) drag.moved = true;
+    if (!drag.moved) return;
+    drag.points.push(toPixel(ev)); drag.frames.push(shownFrame);
+    sctx.clearRect(0, 0, sketch.width, sketch.height);
+    sctx.strokeStyle = "rgba(255,140,0,0.8)"; sctx.lineWidth = 1; sctx.beginPath();
+    drag.points.forEach(([u, v], i) => (i ? sctx.lineTo(u + 0.5, v + 0.5) : sctx.moveTo(u + 0.5, v + 0.5)));
+    sctx.stroke();
+  });
+  view.addEventListener("pointerup", async (ev) => {
+    if (!drag) return;
+    const d = drag; drag = null;
+    sctx.clearRect(0, 0, sketch.width, sketch.height);
+    if (d.moved && d.points.length >= 2) {
+      await api("POST", "/api/annotations", { points: d.points, frames: d.frames });
+    } else {
+      const [u, v] = d.points[0];
+      await api("POST", "/api/annotations", { u, v, frame: d.frames[0] });
+    }
+  });
+
+  // ------------------------------------------------------------------ toggles, pause, tri-planar
+  for (const box of document.querySelectorAll("input[data-layer]")) {
+    box.addEventListener("change", () => { toggledAt = performance.now(); api("POST", "/api/layers", { [box.dataset.layer]: box.checked }); });
+  }
+  $("pause").addEventListener("click", () => api("POST", "/api/pause", { paused: !(lastState && lastState.paused) }));
+
+  function refreshTriplanar() {
+    const t = Date.now();
+    for (const v of ["axial", "coronal", "sagittal"]) $("tp-" + v).src = `/api/triplanar/${v}.png${q({ t })}`;
+  }
+  refreshTriplanar();
+  setInterval(refreshTriplanar, 1500);
+  connect();
+})();

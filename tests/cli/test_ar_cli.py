@@ -1,0 +1,54 @@
+"""`endoar ar stability`: the issue's JSON keys on the twin (tiny settings), plots written, bad input exits 2."""
+
+import json
+
+from endoar.cli.entry_points import main
+
+KEYS = {"depth_mae_mm", "depth_mae_std_mm", "depth_max_err_mm", "latency_discrepancy_ms", "annotation_drift_mm",
+        "annotation_rpe_mm", "capture_to_depth_ms", "capture_to_display_ms"}
+
+
+def test_feature_ar_stability_json_contract(capsys, tmp_path):
+    code = main(["ar", "stability", "--scene", "nasal", "--path", "oracle", "--trials", "1", "--size", "48x48",
+                 "--amplitude", "1.2", "--no-ablation", "--out", str(tmp_path), "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    data = json.loads(out)  # exactly one JSON object on stdout
+    assert KEYS <= data.keys()
+    assert all(isinstance(data[k], float) for k in KEYS)
+    assert data["depth_mae_mm"] < 1.5 and data["latency_discrepancy_ms"] < 15.0
+    assert data["n_trials"] == 1 and data["no_compensation"] is None
+    assert json.loads((tmp_path / "stability.json").read_text())["depth_mae_mm"] == data["depth_mae_mm"]
+    assert {p.rsplit("/", 1)[-1] for p in data["plots"]} == {"ar_latency_compensation.png", "ar_depth_filter.png"}
+
+
+def test_exception_ar_stability_bad_args(capsys):
+    for argv in (["--size", "12x"], ["--trials", "0"], ["--amplitude", "-1"], ["--path", "nope"]):
+        assert main(["ar", "stability", *argv, "--json"]) == 2
+        out, err = capsys.readouterr()
+        assert out == "" and err.strip() and "Traceback" not in err
+
+
+def test_exception_serve_bad_args(capsys):
+    for argv in (["--scene", "moon"], ["--format", "gif"], ["--port", "70000"]):
+        assert main(["serve", *argv]) == 2
+        _, err = capsys.readouterr()
+        assert err.strip() and "Traceback" not in err
+
+
+def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
+    from endoar.pipeline.record import read_tracking, read_video
+
+    rec = tmp_path / "live.mcap"
+    code = main(["ar", "live", "--path", "oracle", "--duration", "1.5", "--rate", "20", "--size", "64x64",
+                 "--slicer-port", "0", "--record", str(rec), "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["n_frames"] == 30 and data["n_not_ok"] == 0 and data["n_annotations"] == 1
+    assert data["annotation_rpe_mm"] < 1.0  # the scripted annotation stays on the wall
+    assert data["slicer"]["transforms_sent"] == data["slicer"]["frames_sent"] == 30
+    assert {"p50_ms", "p95_ms"} <= data["latency"]["overlay"].keys()
+    assert data["latency"]["capture_to_display"]["p50_ms"] > data["latency"]["video_latency_ms"]
+    assert len(read_video(rec)) == 30 and len(read_tracking(rec)) > 30  # 40 Hz tracker, 20 Hz video
+    assert main(["ar", "live", "--record", str(rec), "--json"]) == 2  # never overwrites a recording

@@ -1,0 +1,145 @@
+"""The live AR pipeline on the twin: anchored annotations, latency compensation, stale tracking, async depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endoar.devices.em import EMToolSpec, SimulatedEMTracker
+from endoar.devices.em_field import SensorCoils
+from endoar.ar.overlay import OverlayLayers
+from endoar.errors import FrameError
+from endoar.geometry.transforms import invert_transform
+from endoar.pipeline.live import LiveTwinPipeline
+from endoar.pipeline.records import ToolPose, TrackingSample
+from endoar.pipeline.sync import SyncStatus
+
+SIZE = (96, 96)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from endoar.twin.scene import TwinScene
+
+    sc = TwinScene.nasal(seed=0, image_size=SIZE)
+    yield sc
+    sc.close()
+
+
+@pytest.fixture(scope="module")
+def traj(scene):
+    from endoar.twin.trajectories import forward_backward
+
+    # 3 mm/s at 50 Hz, looking ahead along the centreline: 1.2 s
+    return forward_backward(scene.anatomy, speed_mm_s=3.0, rate_hz=50.0, amplitude_mm=1.8, cycles=1, start_fraction=0.3)
+
+
+def _click_pixel(result) -> tuple[float, float]:
+    """An off-centre pixel with valid true depth (radial image motion when the scope moves along its axis)."""
+    d = result.true_depth_mm
+    h, w = d.shape
+    for u, v in ((w * 0.3, h * 0.3), (w * 0.7, h * 0.3), (w * 0.3, h * 0.7), (w * 0.7, h * 0.7)):
+        if np.isfinite(d[int(v), int(u)]) and 2.0 < d[int(v), int(u)] < 20.0:
+            return float(u), float(v)
+    raise AssertionError("no valid off-centre pixel")
+
+
+def _run(scene, traj, compensate=True, **kw):
+    """Run, click after the first depth, return (pipeline, annotation, errors px, click result)."""
+    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", oracle_noise_mm=0.02, tracker_options={"noise": None},
+                            depth_latency_s=0.2, compensate_latency=compensate, draw_structures=False, **kw)
+    ann, errs, clicked = None, [], None
+    for r in pipe:
+        if ann is None:
+            if r.depth_mm is not None and r.pose.ok:
+                ann = pipe.click(*_click_pixel(r))
+                clicked = r
+            continue
+        assert r.pose.ok
+        p_cam = (invert_transform(r.true_world_from_camera) @ np.r_[ann.points_world[0], 1.0])[:3]
+        truth = scene.camera.project(p_cam[None], distort=True)[0]
+        errs.append(float(np.linalg.norm(r.projected[0].pixels[0] - truth)))
+    return pipe, ann, np.asarray(errs), clicked
+
+
+def test_feature_annotation_stays_anchored_with_oracle_depth_and_compensation(scene, traj):
+    pipe, ann, errs, clicked = _run(scene, traj)
+    assert len(errs) > 20
+    assert errs.max() < 1.5  # px, over the whole motion
+    # placed on the true surface: the true depth at the click, back-projected with the true pose
+    u, v = ann.pixels_px[0]
+    d_true = clicked.true_depth_mm[int(round(v)), int(round(u))]
+    p_cam = scene.camera.backproject(np.array([[u, v]]), np.array([d_true]), undistort=True)[0]
+    p_true = clicked.true_world_from_camera[:3, :3] @ p_cam + clicked.true_world_from_camera[:3, 3]
+    assert np.linalg.norm(ann.points_world[0] - p_true) < 0.3  # mm (warped oracle depth, 0.02 mm noise)
+    lat = pipe.latency_summary()
+    for stage in ("render", "sync", "depth", "warp", "annotations", "overlay", "capture_to_display", "capture_to_depth"):
+        assert lat[stage]["p50_ms"] is not None and lat[stage]["p95_ms"] >= lat[stage]["p50_ms"]
+    assert lat["capture_to_depth"]["p50_ms"] == pytest.approx(300.0)  # 100 ms video + 200 ms inference
+    assert lat["capture_to_display"]["p50_ms"] > 100.0
+
+
+def test_feature_latency_compensation_reduces_drift(scene, traj):
+    _, _, comp, _ = _run(scene, traj, compensate=True)
+    _, _, raw, _ = _run(scene, traj, compensate=False)
+    # 80 ms at 3 mm/s = 0.24 mm of lag: several px at a few mm depth with f ~ 40 px
+    assert raw.mean() > 0.5
+    assert raw.mean() > 3.0 * comp.mean()
+
+
+def test_feature_async_depth_is_latest_with_its_frame_time(scene, traj):
+    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker_options={"noise": None}, depth_latency_s=0.2,
+                            draw_structures=False, temporal_filter=False, warp=False)
+    results = pipe.run(40)
+    with_depth = [r for r in results if r.depth_mm is not None]
+    assert with_depth and with_depth[0].t_ns >= 0.2e9 - 1  # first result ready 200 ms after its frame
+    for r in with_depth:
+        assert r.depth_age_ms >= 200.0 - 1e-6  # never newer than the inference latency allows
+        assert r.depth_age_ms <= 420.0  # and refreshed every inference (one at a time)
+    # one inference at a time: about one per 200 ms of frames
+    assert 3 <= len(pipe.depth_log) <= 5
+
+
+def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
+    tool = LiveTwinPipeline.tool
+    em = SimulatedEMTracker(traj, tools={tool: EMToolSpec(SensorCoils.six_dof(), scene.endoscope.camera_from_sensor)},
+                            latency_s=0.08, noise=None, t0_ns=0)
+    samples = []
+    for s in em:
+        meas_s = s.device_time_s
+        if 0.5 <= meas_s <= 0.8:  # a 300 ms dropout
+            s = TrackingSample(s.t_ns, s.frame_number, {tool: ToolPose.missing()}, s.device_time_s)
+        samples.append(s)
+    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker=samples, depth_latency_s=0.2,
+                            draw_structures=True, layers=OverlayLayers(hud=False))
+    results, ann = [], None
+    for r in pipe:
+        if ann is None and r.depth_mm is not None and r.pose.ok and r.t_ns < 0.45e9:
+            ann = pipe.click(*_click_pixel(r))
+        results.append(r)
+    assert ann is not None
+    inside = [r for r in results if 0.55e9 <= r.t_ns <= 0.75e9]
+    assert inside and all(r.pose.status in (SyncStatus.MISSING, SyncStatus.STALE, SyncStatus.INVALID) for r in inside)
+    for r in inside:
+        assert r.projected == []
+        assert tuple(r.overlay[r.overlay.shape[0] // 2, 0]) == (230, 20, 20)  # red border
+        # where the annotation truly is, the frame is untouched (nothing drawn from the pose)
+        p_cam = (invert_transform(r.true_world_from_camera) @ np.r_[ann.points_world[0], 1.0])[:3]
+        u, v = np.round(scene.camera.project(p_cam[None], distort=True)[0]).astype(int)
+        patch = (slice(max(v - 2, 8), v + 3), slice(max(u - 2, 8), u + 3))
+        np.testing.assert_array_equal(r.overlay[patch], r.image[patch])
+        # nothing at all drawn below the banner and inside the border
+        h, w = r.image.shape[:2]
+        np.testing.assert_array_equal(r.overlay[32:h - 6, 6:w - 6], r.image[32:h - 6, 6:w - 6])
+        with pytest.raises(FrameError):
+            pipe._last = r
+            pipe.click(float(u), float(v))
+    before = [r for r in results if ann is not None and 0.3e9 <= r.t_ns <= 0.45e9 and r.pose.ok]
+    assert before and not np.array_equal(before[-1].overlay, before[-1].image)  # drawn while tracking is OK
+    after = [r for r in results if r.t_ns >= 0.95e9]
+    assert after and all(r.pose.ok for r in after)  # recovers
+
+
+def test_exception_unknown_depth_path(scene, traj):
+    with pytest.raises(ValueError, match="depth_path"):
+        LiveTwinPipeline(scene, traj, depth_path="magic")
