@@ -41,7 +41,7 @@ def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
 
     rec = tmp_path / "live.mcap"
     code = main(["ar", "live", "--path", "oracle", "--duration", "1.5", "--rate", "20", "--size", "64x64",
-                 "--slicer-port", "0", "--record", str(rec), "--json"])
+                 "--slicer-port", "0", "--record", str(rec), "--meshes", str(tmp_path / "m"), "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
     data = json.loads(out)
@@ -51,4 +51,8 @@ def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
     assert {"p50_ms", "p95_ms"} <= data["latency"]["overlay"].keys()
     assert data["latency"]["capture_to_display"]["p50_ms"] > data["latency"]["video_latency_ms"]
     assert len(read_video(rec)) == 30 and len(read_tracking(rec)) > 30  # 40 Hz tracker, 20 Hz video
+    import trimesh
+
+    airway = trimesh.load(tmp_path / "m" / "airway.stl")
+    assert len(data["meshes"]) >= 3 and airway.bounds[1][1] - airway.bounds[0][1] > 50.0  # 60-80 mm deep, mm
     assert main(["ar", "live", "--record", str(rec), "--json"]) == 2  # never overwrites a recording

@@ -107,6 +107,9 @@ def live(
     realtime: bool = typer.Option(False, "--realtime", help="Pace frames to the wall clock (for a live Slicer view)."),
     annotate: bool = typer.Option(True, "--annotate/--no-annotate",
                                   help="Place a scripted annotation at the image centre once depth is ready."),
+    meshes: Optional[Path] = typer.Option(None, "--meshes",
+                                          help="Also write the scene's airway and critical structures as STL "
+                                               "(model frame, LPS, mm) to this folder, to load in Slicer."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on the twin (EM tracking with 80 ms latency compensated, asynchronous depth,
@@ -114,7 +117,8 @@ def live(
 
     JSON keys: n_frames, n_not_ok, n_annotations, annotation_rpe_mm (RMS error of the scripted annotation
     against its true projection while in view, mm on the re-projected plane, eq. 2.24), latency (per-stage p50/p95 ms,
-    capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path).
+    capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
+    meshes (STL files written).
     """
     import time as _time
 
@@ -138,6 +142,12 @@ def live(
     twin = TwinScene.named(scene.value, seed=seed, image_size=(w, h))
     bridge = recorder = None
     try:
+        written = []
+        if meshes is not None:
+            meshes.mkdir(parents=True, exist_ok=True)
+            for name, mesh in {"airway": twin.anatomy.airway, **twin.anatomy.structures}.items():
+                mesh.export(meshes / f"{name}.stl")
+                written.append(str(meshes / f"{name}.stl"))
         n = max(3, int(round(duration_s * rate_hz)))
         traj = centreline_flythrough(twin.anatomy, n, rate_hz=rate_hz, start_fraction=0.15, end_fraction=0.75,
                                      seed=seed)
@@ -187,7 +197,7 @@ def live(
             "latency": pipe.latency_summary(), "path": path.value, "image_size": [w, h],
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
-            "record": None if record is None else str(record),
+            "record": None if record is None else str(record), "meshes": written,
         }
     finally:
         if recorder is not None:
