@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from endoar.cli.common import UserError, emit
+from endoar.cli.twin import parse_size
 
 app = typer.Typer(help="Augmented reality: stability evaluation of anchored annotations and depth.", no_args_is_help=True)
 
@@ -25,10 +26,8 @@ class DepthPathOpt(str, Enum):
 
 
 def _size(spec: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in spec.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size: expected WIDTHxHEIGHT such as 128x128, got {spec!r}") from None
+    """WIDTHxHEIGHT, bounded to what a CPU evaluation can render (32-1024 px)."""
+    w, h = parse_size(spec)
     if not (32 <= w <= 1024 and 32 <= h <= 1024):
         raise UserError(f"--size: expected width and height in [32, 1024] px, got {spec!r}")
     return w, h

@@ -92,9 +92,11 @@ def _check_weights(weights, n: int) -> np.ndarray:
 
 def _check_spread(centred: dict[str, np.ndarray], w: np.ndarray) -> None:
     """Raise unless each set of weighted centred points spans at least a plane (rank >= 2)."""
-    scatter = np.stack([(w[:, None] * c).T @ c for c in centred.values()])
-    sv = np.sqrt(np.clip(np.linalg.eigvalsh(scatter)[:, ::-1], 0.0, None))  # singular values, descending
-    for name, s in zip(centred, sv, strict=True):
+    # SVD of the weighted points themselves: singular values of a rank-1 set come out at ~eps * s0, whereas
+    # square roots of the scatter matrix's eigenvalues carry ~sqrt(eps) * s0 of round-off
+    sw = np.sqrt(w)[:, None]
+    for name, c in centred.items():
+        s = np.linalg.svd(sw * c, compute_uv=False)  # descending
         if s[0] <= 1e-12 or s[1] <= _RANK_TOL * s[0]:
             kind = "coincident" if s[0] <= 1e-12 else "collinear"
             raise RegistrationError(
