@@ -195,3 +195,19 @@ def test_smoke_grey_input_and_scene_from_phantom_like(camera):
     grey = np.full((257, 257), 50, np.uint8)
     out = render_overlay(grey, camera, SyncedPose.fixed(np.eye(4)))
     assert out.shape == (257, 257, 3) and out.dtype == np.uint8
+
+
+def test_exception_hidden_labelled_annotation_far_outside_view_is_skipped(camera, frame):
+    """A labelled point beside the lens projects through the distortion polynomial far off-image: skipped, no crash."""
+    from endoar.ar.annotations import AnnotationStore
+    from endoar.ar.overlay import OverlayLayers, render_overlay
+
+    cam = CameraModel(camera.K, [0.3, 0.2, 0.0, 0.0, 0.1], camera.image_size)
+    far = cam.project(np.array([[40.0, 0.0, 0.5]]), distort=True)[0]
+    assert not np.all(np.isfinite(far)) or np.abs(far).max() > 1e4  # the fold-over this guards against
+    store = AnnotationStore()
+    store.add(Annotation("beside", "label", [[40.0, 0.0, 0.5]], label="beside the lens"))
+    store.add(Annotation("line", "polyline", [[40.0, 0.0, 0.5], [0.0, 0.0, 20.0]]))
+    out = render_overlay(frame, cam, SyncedPose.fixed(np.eye(4)), annotations=store,
+                         layers=OverlayLayers(hidden_annotations=True, hud=False), distort=True)
+    assert out.shape == frame.shape and np.array_equal(out, frame)  # nothing on screen to draw

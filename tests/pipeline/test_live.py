@@ -143,3 +143,34 @@ def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
 def test_exception_unknown_depth_path(scene, traj):
     with pytest.raises(ValueError, match="depth_path"):
         LiveTwinPipeline(scene, traj, depth_path="magic")
+
+
+def test_feature_pipeline_uses_the_given_camera(scene, traj):
+    from endoar.geometry.camera import CameraModel
+
+    cam = scene.camera
+    explicit, ann, errs_true, clicked = _run(scene, traj, camera=cam)
+    assert explicit.camera is cam and errs_true.max() < 1.5
+    # the annotation is back-projected through the camera the pipeline was given (eq. 4.2)
+    K = cam.K.copy()
+    K[0, 0] *= 1.15
+    K[1, 1] *= 1.15
+    wrong = CameraModel(K=K, dist=cam.dist, image_size=cam.image_size)
+    pipe, ann_w, errs_wrong, clicked_w = _run(scene, traj, camera=wrong)
+    assert pipe.camera is wrong and pipe.filter.camera is wrong
+    u, v = ann_w.pixels_px[0]
+    d = ann_w.depth_mm[0]
+    p_cam = wrong.backproject(np.array([[u, v]]), np.array([d]), undistort=True)[0]
+    pose = np.asarray(ann_w.world_from_camera)
+    np.testing.assert_allclose(ann_w.points_world[0], pose[:3, :3] @ p_cam + pose[:3, 3], atol=1e-9)
+    # a 15 % focal-length error does not stay anchored as the scope moves (the true lens does)
+    assert errs_wrong.mean() > 3.0 * errs_true.mean()
+
+
+def test_exception_camera_of_another_size(scene, traj):
+    from endoar.errors import ShapeError
+
+    with pytest.raises(ShapeError, match="camera: expected image_size"):
+        LiveTwinPipeline(scene, traj, depth_path="oracle", camera=scene.camera.scaled((64, 64)))
+    with pytest.raises(ShapeError, match="camera: expected a CameraModel"):
+        LiveTwinPipeline(scene, traj, depth_path="oracle", camera=np.eye(3))

@@ -293,7 +293,10 @@ def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int) -> None:
 
 def _text(img: np.ndarray, text: str, org, colour=(255, 255, 255), scale: float = 0.4, thickness: int = 1) -> None:
     x, y = int(org[0]), int(org[1])
-    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness + 2, cv2.LINE_AA)
+    # a dark halo from the same stroke shifted by 1 px (a thicker stroke would also advance each glyph further:
+    # OpenCV's Hershey spacing grows with the thickness, and the halo would drift off the text)
+    for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness, cv2.LINE_AA)
     cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, tuple(int(c) for c in colour), thickness,
                 cv2.LINE_AA)
 
@@ -411,6 +414,11 @@ def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camer
     for a, pa in zip(items, projected):
         pix, vis, dist = pa.pixels, pa.visible, pa.distance_mm
         finite = np.isfinite(pix).all(axis=1) & (dist > 0)
+        # far outside the view (e.g. beside the lens, where the distortion polynomial throws points to
+        # ~1e9 px): nothing to draw, and cv2 would overflow its int coordinates
+        h, w = img.shape[:2]
+        finite &= (np.abs(np.nan_to_num(pix[:, 0], nan=0.0) - 0.5 * w) < 2.0 * w) & (
+            np.abs(np.nan_to_num(pix[:, 1], nan=0.0) - 0.5 * h) < 2.0 * h)
         if a.kind is AnnotationKind.POLYLINE:
             pts = _fixed(np.where(np.isfinite(pix), pix, 0.0))
             for i in range(len(pts) - 1):

@@ -24,15 +24,34 @@ def _shared_data() -> Path | None:
     return None
 
 
+def _serve_with_defaults(seed: int) -> None:
+    """`endoar serve` with the defaults of its options (the twin seed from --seed)."""
+    import inspect
+
+    from endoar.cli.serve import serve
+
+    kwargs = {}
+    for name, param in inspect.signature(serve).parameters.items():
+        default = param.default
+        kwargs[name] = getattr(default, "default", default)  # typer.Option(...) -> its default value
+    kwargs["seed"] = seed
+    serve(**kwargs)
+
+
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder for report.html and figures."),
     seed: int = typer.Option(0, "--seed", help="Seed of every generated data set."),
     as_json: bool = typer.Option(False, "--json", help="Print the headline numbers as one JSON object."),
+    serve_ui: bool = typer.Option(False, "--serve", help="Instead of the report, start the live AR browser UI on the "
+                                                         "twin (`endoar serve` with its defaults)."),
 ) -> None:
-    """Run the end-to-end walkthrough and write OUT/report.html.
+    """Run the end-to-end walkthrough and write OUT/report.html (or, with --serve, start the live UI).
 
     JSON keys: report (path), seconds, and the headline numbers of each section.
     """
+    if serve_ui:
+        _serve_with_defaults(seed)
+        return
     from rich.progress import Progress
 
     from endoar.report.foundations import build_foundations
@@ -57,6 +76,12 @@ def demo(
         sections.append(("depth", lambda: depth_section.build_depth(report, out, seed=seed)))
     except ImportError:
         logger.debug("depth section not available")
+    try:
+        from endoar.report import ar_section  # the whole workflow on the twin: calibrate, register, annotate, guide
+
+        sections.append(("AR end to end", lambda: ar_section.build_ar(report, out, seed=seed)))
+    except ImportError:
+        logger.debug("AR section not available")
     summary: dict = {}
     with Progress(transient=True, disable=as_json) as progress:
         task = progress.add_task("demo", total=len(sections))
