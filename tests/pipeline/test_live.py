@@ -138,6 +138,37 @@ def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
     assert before and not np.array_equal(before[-1].overlay, before[-1].image)  # drawn while tracking is OK
     after = [r for r in results if r.t_ns >= 0.95e9]
     assert after and all(r.pose.ok for r in after)  # recovers
+    # guidance: never a silent OK without a pose; with one, the exact distance from the true tip
+    assert all(r.guidance.level.value == "UNKNOWN" for r in inside)
+    for r in after:
+        truth = pipe.guidance.evaluate(r.true_world_from_camera[:3, 3])
+        assert r.guidance.nearest == truth.nearest
+        assert abs(r.guidance.nearest_mm - truth.nearest_mm) < 0.2  # noise-free tracker, compensated latency
+
+
+def test_feature_guidance_warns_near_a_critical_structure(scene):
+    from endoar.ar.guidance import GuidanceMonitor
+    from endoar.twin.trajectories import Trajectory
+
+    anatomy = scene.anatomy
+    name = next(n for n in anatomy.structures if n != "target")
+    mesh = anatomy.structures[name]
+    # approach the structure's surface from 8 mm to 1 mm outside along its outward normal
+    i = int(np.argmax(mesh.area_faces))
+    c, n = mesh.triangles_center[i], mesh.face_normals[i]
+    gaps = np.linspace(8.0, 1.0, 15)
+    poses = np.tile(np.eye(4), (len(gaps), 1, 1))
+    poses[:, :3, 3] = c + gaps[:, None] * n
+    traj = Trajectory(np.arange(len(gaps)) / 10.0, poses)
+    monitor = GuidanceMonitor({name: mesh})
+    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker_options={"noise": None}, depth_latency_s=0.0,
+                            guidance=monitor, draw_structures=False)
+    results = [r for r in pipe if r.pose.ok]
+    levels = {round(float(g), 1): r.guidance.level.value for g, r in zip(gaps[-len(results):], results)}
+    assert all(levels[g] == "OK" for g in levels if g > 5.3)
+    assert all(levels[g] == "CAUTION" for g in levels if 2.3 < g < 4.7)
+    assert all(levels[g] == "DANGER" for g in levels if g < 1.7)
+    assert results[-1].guidance.nearest_mm == pytest.approx(1.0, abs=0.2)
 
 
 def test_exception_unknown_depth_path(scene, traj):

@@ -50,7 +50,7 @@ logger = logging.getLogger(__name__)
 
 DEPTH_PATHS = ("fused", "thesis", "raw", "oracle")
 #: stages whose CPU time adds to capture-to-display
-DISPLAY_STAGES = ("sync", "warp", "annotations", "overlay")
+DISPLAY_STAGES = ("sync", "warp", "annotations", "guidance", "overlay")
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,6 +86,7 @@ class LiveResult:
     stage_ms: dict = field(default_factory=dict)
     capture_to_display_ms: float = float("nan")
     new_depth: bool = False
+    guidance: object = None  # GuidanceReport of the scope tip (None when guidance is off)
 
     @property
     def status(self) -> SyncStatus:
@@ -104,6 +105,7 @@ class LiveResult:
             "stage_ms": {k: float(v) for k, v in self.stage_ms.items()},
             "capture_to_display_ms": float(self.capture_to_display_ms), "new_depth": bool(self.new_depth),
             "annotations_visible": {p.id: p.visible.tolist() for p in self.projected},
+            "guidance": None if self.guidance is None else self.guidance.to_dict(),
         }
 
 
@@ -149,6 +151,9 @@ class LiveTwinPipeline:
         on_frame: optional callback(LiveResult).
         seed: seed of the oracle noise and of the simulated tracker (unless given in tracker_options).
         warp: warp the latest depth into the current frame (for clicks and occlusion).
+        guidance: a `GuidanceMonitor` for the scope tip's distance to the critical structures, shown as
+            HUD warnings and kept in `LiveResult.guidance`; "auto" (default): one over the scene's
+            structures when structures are drawn; None: off.
         camera: the intrinsics the pipeline believes in (placing and projecting annotations, the depth
             warp and filter, the overlay), e.g. a `CameraCalibration.camera`; default the scene's true
             camera. Frames are always rendered through the scene's true camera.
@@ -167,7 +172,7 @@ class LiveTwinPipeline:
                  depth_latency_s: float | None = None, oracle_noise_mm: float = 0.1, estimator=None,
                  overlay_scene: OverlayScene | None = None, draw_structures: bool = True, stale_ms: float = 100.0,
                  recorder=None, bridge=None, on_frame: Callable[[LiveResult], None] | None = None, seed: int = 0,
-                 warp: bool = True, layers: OverlayLayers | None = None, camera: CameraModel | None = None):
+                 warp: bool = True, layers: OverlayLayers | None = None, guidance="auto", camera: CameraModel | None = None):
         from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
         from endoar.devices.em_field import SensorCoils
 
@@ -219,6 +224,15 @@ class LiveTwinPipeline:
         if overlay_scene is None and draw_structures:
             overlay_scene = OverlayScene.from_anatomy(scene.anatomy)
         self.overlay_scene = overlay_scene if draw_structures else None
+        if isinstance(guidance, str):
+            if guidance != "auto":
+                raise ValueError(f"guidance: expected a GuidanceMonitor, 'auto' or None, got {guidance!r}")
+            guidance = None
+            if draw_structures and getattr(scene.anatomy, "structures", None):
+                from endoar.ar.guidance import GuidanceMonitor
+
+                guidance = GuidanceMonitor(scene.anatomy)
+        self.guidance = guidance
         self.recorder = recorder
         self.bridge = bridge
         self.on_frame = on_frame
@@ -346,16 +360,26 @@ class LiveTwinPipeline:
             projected = project_annotations(self.annotations, self.camera, pose, depth, distort=True)
         self._time("annotations", 1e3 * (time.perf_counter() - c0), ms)
 
+        # guidance: the scope tip's distance to the critical structures (UNKNOWN when the pose is not OK)
+        report = None
+        if self.guidance is not None:
+            c0 = time.perf_counter()
+            report = self.guidance.evaluate_pose(pose, source="scope")
+            self._time("guidance", 1e3 * (time.perf_counter() - c0), ms)
+
         # overlay
         c0 = time.perf_counter()
         budget = self.video_latency_ns / 1e6 + sum(ms.get(s, 0.0) for s in DISPLAY_STAGES)
+        hud = HudInfo(latency_ms=budget) if report is None else HudInfo(
+            latency_ms=budget, warnings=(report.message,), level=report.level.value)
         overlay = render_overlay(image, self.camera, pose, annotations=self.annotations, scene=self.overlay_scene,
-                                 depth_mm=depth, layers=self.layers, hud=HudInfo(latency_ms=budget), distort=True)
+                                 depth_mm=depth, layers=self.layers, hud=hud, distort=True)
         self._time("overlay", 1e3 * (time.perf_counter() - c0), ms)
         c2d = self.video_latency_ns / 1e6 + sum(ms.get(s, 0.0) for s in DISPLAY_STAGES)
         self.display_times_ms.record(c2d)
         result = LiveResult(k, t_c, pose, true_pose, image, overlay, depth,
-                            None if latest is None else latest.t_ns, frame.depth_mm, projected, ms, c2d, new_depth)
+                            None if latest is None else latest.t_ns, frame.depth_mm, projected, ms, c2d, new_depth,
+                            report)
         self._last = result
 
         # sinks
