@@ -40,6 +40,8 @@ from endoar.app.session import LiveSession  # noqa: E402
 from endoar.geometry.transforms import invert_transform  # noqa: E402
 
 
+# Timeouts are generous (the CI machine is shared with a second test worker); the assertions are on pixels and
+# millimetres, never on time.
 def _wait(cond, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -61,7 +63,9 @@ def served():
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio"))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
-    _wait(lambda: server.started, 20, "uvicorn to start")
+    _wait(lambda: server.started, 60, "uvicorn to start")
+    session.triplanar_png(force=True)  # build the CT volume now, not while the page loads
+    _wait(lambda: session.latest() is not None, 60, "the first frame")
     yield session, f"http://127.0.0.1:{port}/"
     server.should_exit = True
     thread.join(10)
@@ -98,12 +102,12 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
     cam = session.camera
     t_start = time.monotonic()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True, timeout=30_000)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True, timeout=60_000)
         try:
             page = browser.new_page(viewport={"width": 1150, "height": 760})
-            page.set_default_timeout(15_000)
-            page.goto(url, timeout=15_000)
-            page.wait_for_function("window.endoar && window.endoar.framesShown >= 3", timeout=20_000)
+            page.set_default_timeout(60_000)
+            page.goto(url, wait_until="domcontentloaded", timeout=60_000)
+            page.wait_for_function("window.endoar && window.endoar.framesShown >= 3", timeout=60_000)
             assert page.locator("#status").inner_text() == "tracking OK"
 
             # ---- click on the live view at a pixel with depth
@@ -113,7 +117,7 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
             box = page.locator("#view").bounding_box()
             scale = box["width"] / cam.width
             page.mouse.click(box["x"] + (u + 0.5) * scale, box["y"] + (v + 0.5) * scale)
-            page.wait_for_function("document.querySelectorAll('#annotations li').length === 1", timeout=10_000)
+            page.wait_for_function("document.querySelectorAll('#annotations li').length === 1", timeout=60_000)
             assert page.locator("#count").inner_text() == "1"
             (ann,) = session.store.list()
             p0 = ann.points_world[0].copy()
@@ -122,7 +126,7 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
 
             # ---- it is drawn: the canvas shows the annotation colour at its projection
             created = session.latest().index
-            page.wait_for_function(f"window.endoar.lastFrame > {created}", timeout=10_000)
+            page.wait_for_function(f"window.endoar.lastFrame > {created}", timeout=60_000)
             st = page.evaluate("window.endoar.shownState")
             pix = st["projected"][ann.id]["pixels_px"][0]
             assert st["projected"][ann.id]["visible"] == [True]
@@ -130,8 +134,8 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
             assert np.max(np.abs(rgb - ORANGE)) < 40, f"pixel {pix} shows {rgb}, expected the annotation colour"
 
             # ---- the scope flies on; the annotation stays on the surface
-            _wait(lambda: session.latest().index >= created + 14, 15, "14 more frames")
-            page.wait_for_function(f"window.endoar.lastFrame >= {created + 12}", timeout=10_000)
+            _wait(lambda: session.latest().index >= created + 14, 60, "14 more frames")
+            page.wait_for_function(f"window.endoar.lastFrame >= {created + 12}", timeout=60_000)
             st = page.evaluate("window.endoar.shownState")
             np.testing.assert_array_equal(st["annotations"][0]["points_world"][0], p0)  # as served  # world point unchanged
             later = st["projected"][ann.id]
@@ -142,14 +146,14 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
             # ---- layer toggle: annotations off -> not drawn there any more; back on
             page.locator("input[data-layer=annotations]").uncheck()
             page.wait_for_function("window.endoar.shownState && !window.endoar.shownState.layers.annotations",
-                                   timeout=10_000)
+                                   timeout=60_000)
             st = page.evaluate("window.endoar.shownState")
             off = st["projected"][ann.id]
             if off["visible"] == [True]:
                 rgb = _canvas_rgb(page, *off["pixels_px"][0])
                 assert np.max(np.abs(rgb - ORANGE)) >= 40, f"annotations layer off but {rgb} drawn"
             page.locator("input[data-layer=annotations]").check()
-            page.wait_for_function("window.endoar.shownState.layers.annotations", timeout=10_000)
+            page.wait_for_function("window.endoar.shownState.layers.annotations", timeout=60_000)
 
             # ---- drag draws a polyline (each sample placed with the frame it was drawn on)
             cur = session._frame_for(page.evaluate("window.endoar.lastFrame"))
@@ -161,12 +165,12 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
             for c in range(a, b + 1):
                 page.mouse.move(box["x"] + (c + 0.5) * scale, box["y"] + (row + 0.5) * scale)
             page.mouse.up()
-            page.wait_for_function("document.querySelectorAll('#annotations li').length === 2", timeout=10_000)
+            page.wait_for_function("document.querySelectorAll('#annotations li').length === 2", timeout=60_000)
             line = session.store.list()[-1]
             assert line.kind.value == "polyline" and len(line.points_world) >= 2
             assert float(np.max(session.anatomy.clearance_mm(line.points_world))) < 0.5
-            page.wait_for_function(f"window.endoar.lastFrame > {session.latest().index}", timeout=10_000)
-            page.screenshot(path=str(SHOT), timeout=10_000)
+            page.wait_for_function(f"window.endoar.lastFrame > {session.latest().index}", timeout=60_000)
+            page.screenshot(path=str(SHOT), timeout=60_000)
         finally:
             browser.close()
 
