@@ -1,4 +1,6 @@
-"""`endoar ar stability`: the AR stability evaluation of thesis section 4.3.2 on the twin."""
+"""`endoar ar`: the AR stability evaluation of thesis section 4.3.2 on the twin (`stability`), the live pipeline
+on the twin to Slicer / MCAP (`live`), and the live pipeline on real sources (`run`: OpenCV video + OpenIGTLink
+or recorded tracking)."""
 
 from __future__ import annotations
 
@@ -212,3 +214,206 @@ def live(
               "capture->display p50 (ms)": lat["capture_to_display"]["p50_ms"],
               "capture->depth p50 (ms)": lat["capture_to_depth"]["p50_ms"], "slicer": data["slicer"],
               "record": data["record"]}, False, title="ar live")
+
+
+class RunDepthOpt(str, Enum):
+    fused = "fused"
+    thesis = "thesis"
+    raw = "raw"
+    none = "none"
+
+
+def _transform_file(path: Path, option: str):
+    """A 4x4 rigid transform from a text file, or UserError naming the option."""
+    from endoar.errors import EndoarError
+    from endoar.geometry.transforms import check_transform
+    from endoar.io.text import read_matrix_file
+
+    try:
+        return check_transform(read_matrix_file(path), option.lstrip("-").replace("-", "_"))
+    except EndoarError as exc:
+        raise UserError(f"{option}: {exc}") from None
+
+
+def _tracker_source(spec: str, tool: str):
+    """`igtl://HOST[:PORT]` -> IGTLTrackerSource; a .mcap recording -> McapReplay of /tracking, paced at 1x."""
+    from urllib.parse import urlsplit
+
+    if spec.startswith("igtl://"):
+        from endoar.devices.igtl import DEFAULT_PORT, IGTLTrackerSource
+
+        try:
+            parts = urlsplit(spec)
+            host, port = parts.hostname, parts.port or DEFAULT_PORT
+        except ValueError as exc:
+            raise UserError(f"--tracker: expected igtl://HOST:PORT, got {spec!r} ({exc})") from None
+        if not host:
+            raise UserError(f"--tracker: expected igtl://HOST:PORT, got {spec!r}")
+        return IGTLTrackerSource(host, port, tools=[tool])
+    path = Path(spec)
+    if path.suffix.lower() != ".mcap":
+        raise UserError(f"--tracker: expected igtl://HOST:PORT or a .mcap recording, got {spec!r}")
+    if not path.is_file():
+        raise UserError(f"--tracker: recording {spec!r} not found")
+    from endoar.errors import EndoarError
+    from endoar.pipeline.record import TOPIC_TRACKING, McapReplay
+
+    try:
+        return McapReplay(path, topics=[TOPIC_TRACKING], speed=1.0)  # paced and re-stamped on the host clock
+    except EndoarError as exc:
+        raise UserError(f"--tracker: {exc}") from None
+
+
+@app.command("run")
+def run(
+    video: str = typer.Option(..., "--video", help="Video: a camera index (0), a video file (paced to its frame "
+                                                  "rate) or a stream URL (rtsp://...)."),
+    tracker: str = typer.Option(..., "--tracker", help="Tracker: igtl://HOST:PORT (PLUS Server / OpenIGTLink, "
+                                                      "TRANSFORM <tool>ToTracker) or a .mcap recording "
+                                                      "(replayed at 1x)."),
+    camera: Path = typer.Option(..., "--camera", help="Camera calibration JSON (endoar calibrate camera)."),
+    handeye: Path = typer.Option(..., "--handeye",
+                                 help="sensor_from_camera 4x4 text file (endoar calibrate handeye), mm."),
+    registration: Path = typer.Option(..., "--registration", help="world_from_tracker 4x4 text file (patient "
+                                                                   "registration, model <- tracker), mm."),
+    tool: str = typer.Option("Scope", "--tool", help="The scope's tool name in the tracker stream."),
+    latency_ms: float = typer.Option(0.0, "--latency-ms", help="Tracker latency to compensate, ms (temporal "
+                                                               "calibration)."),
+    camera_latency_ms: float = typer.Option(0.0, "--camera-latency-ms",
+                                            help="Capture -> arrival latency of the video, ms (subtracted from "
+                                                 "frame arrival times; live devices)."),
+    depth: RunDepthOpt = typer.Option(RunDepthOpt.fused, "--depth",
+                                      help="Depth network (committed weights; asynchronous) or none."),
+    undistort: bool = typer.Option(False, "--undistort", help="Undistort frames before depth and overlay."),
+    slicer_port: Optional[int] = typer.Option(None, "--slicer-port",
+                                              help="Serve OpenIGTLink on this port for 3D Slicer (0: any free port)."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Record tracking, raw video, overlay, depth and "
+                                                                  "annotations to this new MCAP file."),
+    duration_s: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: "
+                                                                        "when the video ends, or Ctrl-C)."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
+) -> None:
+    """Run the live AR pipeline on real devices: video + tracker -> pose sync (hand-eye chain, latency
+    compensation) -> asynchronous depth -> annotations -> overlay -> Slicer / MCAP.
+
+    JSON keys: frames_in, frames_processed, frames_dropped (pipeline took a newer frame), drops (pipeline,
+    video, tracker), not_ok_fraction (processed frames whose pose was not OK: stale banner), status_counts,
+    latency (per stage p50_ms / p95_ms, capture_to_output, depth compute), stage_errors, tracking_samples,
+    seconds, video (status, frames, last_error), depth, record, slicer.
+    """
+    import math
+    import time as _time
+
+    from endoar.devices.video import VideoCaptureSource
+    from endoar.errors import DataError, DeviceError, EndoarError
+    from endoar.geometry.camera import CameraModel
+    from endoar.pipeline.ar_runner import build_ar_runner
+
+    for name, value in (("--latency-ms", latency_ms), ("--camera-latency-ms", camera_latency_ms)):
+        if not (math.isfinite(value) and 0.0 <= value <= 2000.0):
+            raise UserError(f"{name}: expected 0-2000 ms, got {value}")
+    if duration_s is not None and not (math.isfinite(duration_s) and 0.0 < duration_s <= 24 * 3600):
+        raise UserError(f"--duration: expected > 0 s, got {duration_s}")
+    if slicer_port is not None and not 0 <= slicer_port <= 65535:
+        raise UserError(f"--slicer-port: expected 0-65535, got {slicer_port}")
+    if record is not None and record.exists():
+        raise UserError(f"--record: {record} exists; choose a new file")
+    try:
+        cam = CameraModel.load_json(camera)
+    except EndoarError as exc:
+        raise UserError(f"--camera: {exc}") from None
+    sensor_from_camera = _transform_file(handeye, "--handeye")
+    world_from_tracker = _transform_file(registration, "--registration")
+    try:
+        source = VideoCaptureSource(video, realtime=True, camera_latency_s=camera_latency_ms / 1e3)
+    except DeviceError as exc:
+        raise UserError(f"--video: {exc}") from None
+    tracker_source = _tracker_source(tracker, tool)
+    try:
+        source.open()
+    except DeviceError as exc:
+        raise UserError(f"--video: {exc}") from None
+    bridge = recorder = None
+    try:
+        if source.frame_size is not None and tuple(source.frame_size) != tuple(cam.image_size):
+            raise UserError(f"--video: frames are {source.frame_size[0]}x{source.frame_size[1]} px but --camera is "
+                            f"calibrated for {cam.width}x{cam.height} px")
+        estimator = None
+        if depth is not RunDepthOpt.none:
+            from endoar.pipeline.live import load_estimator
+
+            try:
+                estimator = load_estimator(depth.value)
+            except ImportError as exc:
+                raise UserError(f"--depth {depth.value}: needs torch ({exc}); install endoar[depth] or use "
+                                "--depth none") from None
+            except DataError as exc:
+                raise UserError(f"--depth {depth.value}: {exc}") from None
+        if slicer_port is not None:
+            from endoar.ar.slicer_bridge import SlicerBridge
+
+            try:
+                bridge = SlicerBridge(slicer_port).start()
+            except (DeviceError, OSError) as exc:
+                raise UserError(f"--slicer-port: {exc}") from None
+            typer.echo(f"endoar ar run: OpenIGTLink on localhost:{bridge.port} (Slicer: OpenIGTLinkIF, Client)",
+                       err=True)
+        if record is not None:
+            from endoar.pipeline.record import McapRecorder
+
+            recorder = McapRecorder(record, image_format="jpeg",
+                                    metadata={"source": "endoar ar run", "video": video, "tracker": tracker,
+                                              "tool": tool})
+        runner = build_ar_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
+                                 world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
+                                 latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
+                                 wait_ms=latency_ms + 50.0, log_every_s=0.0 if as_json else 10.0)
+        start = _time.monotonic()
+        deadline = None if duration_s is None else start + duration_s
+        runner.start()
+        try:
+            while True:  # until the video ends (and its last frame went through), --duration, or Ctrl-C
+                st = runner.stats()
+                if st.sources["video"]["done"] and st.frames_processed + st.frames_dropped >= st.frames_in:
+                    break
+                if deadline is not None and _time.monotonic() >= deadline:
+                    break
+                _time.sleep(0.02)
+        except KeyboardInterrupt:
+            typer.echo("endoar ar run: interrupted, stopping", err=True)
+        finally:
+            runner.stop()
+        seconds = _time.monotonic() - start
+        s = runner.summary()
+        latency = {name: {"p50_ms": e["p50_ms"], "p95_ms": e["p95_ms"]} for name, e in s["stages"].items()}
+        latency["capture_to_output"] = s["capture_to_output"]
+        if "depth" in s["stages"]:
+            latency["depth_compute"] = {"p50_ms": s["stages"]["depth"]["compute_p50_ms"],
+                                        "p95_ms": s["stages"]["depth"]["compute_p95_ms"]}
+        data = {
+            "frames_in": s["frames_in"], "frames_processed": s["frames_processed"],
+            "frames_dropped": s["frames_dropped"],
+            "drops": {"pipeline": s["frames_dropped"], "video": int(source.dropped),
+                      "tracker": int(getattr(tracker_source, "dropped", 0) or 0)},
+            "not_ok_fraction": s["not_ok_fraction"], "status_counts": s["status_counts"], "latency": latency,
+            "stage_errors": {name: e["errors"] for name, e in s["stages"].items()},
+            "tracking_samples": s["tracking_samples"], "seconds": seconds,
+            "video": source.counters(), "depth": depth.value, "undistort": undistort,
+            "record": None if record is None else str(record),
+            "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
+                                                     "frames_sent": bridge.n_frames},
+        }
+    finally:
+        source.close()
+        if recorder is not None:
+            recorder.close()
+        if bridge is not None:
+            bridge.close()
+    if as_json:
+        emit(data, True)
+    else:
+        lat = data["latency"]
+        emit({"frames processed": f"{data['frames_processed']} of {data['frames_in']}", "drops": data["drops"],
+              "not OK": data["not_ok_fraction"],
+              **{f"{k} p50/p95 (ms)": [v["p50_ms"], v["p95_ms"]] for k, v in lat.items()},
+              "record": data["record"], "slicer": data["slicer"]}, False, title="ar run")
