@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endoar.cli.common import to_jsonable
 from endoar.report.html import Report
 
 logger = logging.getLogger(__name__)
@@ -242,25 +243,6 @@ def _strip_figure(strip, fly):
     return fig
 
 
-def _jsonable(x):
-    """Plain JSON values (numpy -> lists / floats, NaN / inf -> None, paths -> str)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 def _fmt_pm(m, s) -> str:
     return "-" if m is None else (f"{m:.4f}" if s is None else f"{m:.4f} +- {s:.4f}")
 
@@ -471,7 +453,7 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
              + ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items())
              + (f"; stability {stab.seconds:.0f} s" if stab is not None else "") + ").")
     record = {"workflow": res.to_dict(), "stability": None if stab is None else stab.to_dict(), "seconds": seconds}
-    (out / "ar_workflow.json").write_text(json.dumps(_jsonable(record)))
+    (out / "ar_workflow.json").write_text(json.dumps(to_jsonable(record)))
     logger.info("AR section built in %.1f s", seconds)
     return {
         "ar_rms_px": float(scope.calibration.rms_px),
