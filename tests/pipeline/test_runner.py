@@ -291,3 +291,62 @@ def test_feature_feed_without_sources_keeps_running_and_routes_items():
         while not sink.frames and time.monotonic() < deadline:
             time.sleep(0.005)
     assert len(sink.frames) == 1 and r.slots["fbg"].get()[0] == {"fbg": 1}
+
+
+class _LiveStream:
+    """A real-time Source: `n` items `period_s` apart, each built from the host clock when it is emitted."""
+
+    def __init__(self, n: int, period_s: float, make):
+        self.n, self.period_s, self.make = n, period_s, make
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def __iter__(self):
+        from endoar.pipeline.records import now_ns
+
+        start = time.monotonic()
+        for k in range(self.n):
+            time.sleep(max(0.0, start + k * self.period_s - time.monotonic()))
+            yield self.make(k, now_ns())
+
+
+def _slow_tracker_run(delay_line: bool):
+    """Video at 50 Hz stamped at acquisition; a tracker at 100 Hz whose samples arrive 80 ms after the pose they
+    measured (x = acquisition time in ms). Returns (frames emitted, sink frames)."""
+    lat = 80 * MS
+    n_video = 50
+    video = _LiveStream(n_video, 0.02, lambda k, t: VideoFrame(t, k, np.zeros((4, 4, 3), np.uint8)))
+    tracker = _LiveStream(int(n_video * 2 + 20), 0.01, lambda k, t: TrackingSample(
+        t, k, {"scope": ToolPose(make_transform(np.eye(3), [(t - lat) / MS, 0.0, 0.0]))}))
+    buf = PoseBuffer("scope", capacity=512)
+    sink = ListSink()
+    if delay_line:
+        r = Runner(sources={"em": tracker, "video": video}, stages=[pose_stage(buf, latency_ns=lat)], sinks=[sink],
+                   buffers=[buf], log_every_s=0, frame_history=16,
+                   frame_ready=lambda f: (buf.latest_t_ns() or -1) >= f.t_ns + lat)
+    else:  # the sync waits on the pipeline thread for the bracketing sample
+        r = Runner(sources={"em": tracker, "video": video}, stages=[pose_stage(buf, latency_ns=lat, wait_ms=150.0)],
+                   sinks=[sink], buffers=[buf], log_every_s=0)
+    r.run(timeout=30)
+    return n_video, sink.frames
+
+
+def test_feature_delay_line_keeps_video_throughput_with_a_slow_tracker():
+    n, waited = _slow_tracker_run(delay_line=False)
+    n, delayed = _slow_tracker_run(delay_line=True)
+    # waiting ~80 ms per frame on the pipeline thread processes about one frame in four; the delay line
+    # processes the newest frame whose pose has arrived, so nearly every frame
+    assert len(delayed) >= 0.5 * n and len(delayed) > 1.5 * len(waited)
+    ok = [f for f in delayed if f.poses["camera"].ok]
+    assert len(ok) >= 0.5 * n
+    for f in ok:  # interpolated between bracketing samples, not extrapolated: exact for linear motion
+        np.testing.assert_allclose(f.poses["camera"].world_from_tool[0, 3], f.t_ns / MS, atol=1e-3)
+
+
+def test_exception_delay_line_history():
+    with pytest.raises(ValueError, match="frame_history"):
+        Runner(frame_ready=lambda f: True, frame_history=0)

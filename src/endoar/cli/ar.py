@@ -367,7 +367,7 @@ def run(
         runner = build_ar_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
                                  world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
                                  latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
-                                 wait_ms=latency_ms + 50.0, log_every_s=0.0 if as_json else 10.0)
+                                 wait_ms=latency_ms + 50.0, delay_line=True, log_every_s=0.0 if as_json else 10.0)
         start = _time.monotonic()
         deadline = None if duration_s is None else start + duration_s
         runner.start()

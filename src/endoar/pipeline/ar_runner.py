@@ -386,7 +386,7 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
                     annotations: AnnotationStore | None = None, overlay_scene: OverlayScene | None = None,
                     sinks: Sequence = (), undistort: bool = False, temporal_filter: bool = False, warp: bool = True,
                     warp_refine: int = 1, stale_ms: float = 100.0, max_extrapolation_ms: float = 50.0,
-                    wait_ms: float = 0.0, layers: OverlayLayers | None = None, recorder=None, bridge=None,
+                    wait_ms: float = 0.0, delay_line: bool = False, layers: OverlayLayers | None = None, recorder=None, bridge=None,
                     clock: Callable[[], int] = now_ns, log_every_s: float = 10.0,
                     stop_on_source_end: bool = True) -> ARRunner:
     """Assemble the live AR pipeline (module docstring) from a video and a tracker Source.
@@ -415,7 +415,12 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
         stale_ms: PoseBuffer stale threshold, ms.
         max_extrapolation_ms: PoseBuffer extrapolation limit, ms.
         wait_ms: the sync waits at most this long for the tracker sample that brackets a frame (0: never;
-            live use: about the latency + one tracker period).
+            live use: about the latency + one tracker period). Without `delay_line` the wait blocks
+            the pipeline thread; with it, frames wait in the runner's delay line instead and the sync
+            finds the sample there.
+        delay_line: hold frames in the runner's bounded delay line until the tracker sample that
+            brackets them has arrived (`Runner(frame_ready=...)`), for at most `wait_ms`; the
+            pipeline then keeps the video's throughput with a tracker slower than the video.
         layers: OverlayLayers (default all).
         recorder: a `McapRecorder` (module docstring), or None.
         bridge: a `SlicerBridge` (started by the caller), or None.
@@ -453,7 +458,8 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
                         world_from_tracker=world_from_tracker)
 
     stages: list[Stage] = [pose_stage(buffer, name=POSE, tool_from_output=sensor_from_camera,
-                                      latency_ns=int(round(lat * 1e9)), wait_ms=float(wait_ms))]
+                                      latency_ns=int(round(lat * 1e9)),
+                                      wait_ms=0.0 if delay_line else float(wait_ms))]
     if undistort:
         stages.append(undistort_stage(camera))
     if estimator is not None:
@@ -514,9 +520,17 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
     if bridge is not None:
         slicer = _SlicerSink(bridge)
         all_sinks.append(slicer)
+    ready = None
+    if delay_line:
+        lat_ns, max_wait_ns = int(round(lat * 1e9)), int(round(float(wait_ms) * 1e6))
+
+        def ready(frame) -> bool:  # its bracketing sample is in, or it has waited long enough
+            newest = buffer.latest_t_ns()
+            return (newest is not None and newest >= frame.t_ns + lat_ns) or clock() - frame.t_ns >= max_wait_ns
+
     runner = ARRunner(annotations=store, camera=view_camera, distort=distort, buffer=buffer, recorder=recorder,
                       sources=sources, stages=stages, sinks=all_sinks, buffers=[buffer], clock=clock,
-                      log_every_s=log_every_s, stop_on_source_end=stop_on_source_end)
+                      log_every_s=log_every_s, stop_on_source_end=stop_on_source_end, frame_ready=ready)
     if slicer is not None:
         slicer.runner = runner
     return runner

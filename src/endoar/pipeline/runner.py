@@ -514,11 +514,19 @@ class Runner:
         stop_on_source_end: stop the pipeline loop once every source is exhausted and the last
             frame was processed (`wait()` returns then); otherwise, or without sources (frames
             pushed with `feed`), keep waiting for frames until `stop()`.
+        frame_ready: optional delay line for a tracker slower than the video: a predicate on a
+            VideoFrame (e.g. "the tracker sample bracketing its time has arrived"). The runner then
+            keeps the last `frame_history` frames and processes the newest *ready* one (older ones
+            are dropped and counted), so the pipeline thread never sleeps waiting for a pose and
+            the throughput stays that of the video; only the display latency grows by the wait.
+            Once the sources are exhausted the remaining frames are processed as they are.
+        frame_history: frames the delay line keeps (bounded memory), >= 1.
     """
 
     def __init__(self, sources: Sequence | Mapping = (), stages: Sequence = (), sinks: Sequence = (), *,
                  buffers: Iterable[PoseBuffer] = (), clock: Callable[[], int] = now_ns, stats_window: int = 1024,
-                 log_every_s: float = 10.0, stop_on_source_end: bool = True) -> None:
+                 log_every_s: float = 10.0, stop_on_source_end: bool = True,
+                 frame_ready: Callable[[VideoFrame], bool] | None = None, frame_history: int = 8) -> None:
         if isinstance(sources, Mapping):
             self.sources = {str(k): v for k, v in sources.items()}
         else:
@@ -533,6 +541,11 @@ class Runner:
         self.clock = clock
         self.log_every_s = float(log_every_s)
         self.stop_on_source_end = bool(stop_on_source_end)
+        if int(frame_history) < 1:
+            raise ValueError(f"frame_history: expected >= 1 frames, got {frame_history}")
+        self.frame_ready = frame_ready
+        self._pending: collections.deque = collections.deque(maxlen=int(frame_history))  # (seq, frame)
+        self._pending_lost = 0  # frames pushed out of the delay line before they were ready
         self.frames = LatestValue[VideoFrame]("frames")
         self.output = LatestValue[LiveFrame]("output")
         self.slots: dict[str, LatestValue] = {"tracking": LatestValue[TrackingSample]("tracking")}
@@ -593,6 +606,11 @@ class Runner:
     def feed(self, item, source: str = "manual") -> None:
         """Route one source item as a source thread would (VideoFrame -> frame slot, TrackingSample -> buffers)."""
         if isinstance(item, VideoFrame):
+            if self.frame_ready is not None:
+                with self._lock:
+                    if len(self._pending) == self._pending.maxlen:
+                        self._pending_lost += 1
+                    self._pending.append((self.frames.seq + 1, item))
             self.frames.put(item, item.t_ns)
         elif isinstance(item, TrackingSample):
             for b in self.buffers:
@@ -625,7 +643,28 @@ class Runner:
     def _sources_done(self) -> bool:
         return all(info["done"] for info in self._source_info.values())
 
+    def _next_ready(self, last_seq: int) -> tuple[VideoFrame, int, int] | None:
+        """Delay line: (frame, seq, dropped) of the newest ready pending frame, removing it and older ones."""
+        flush = self.stop_on_source_end and self.sources and self._sources_done()
+        with self._lock:
+            items = list(self._pending)
+        pick = None
+        for i in range(len(items) - 1, -1, -1):
+            seq, frame = items[i]
+            if seq > last_seq and (flush or self.frame_ready(frame)):
+                pick = i
+                break
+        if pick is None:
+            return None
+        seq, frame = items[pick]
+        with self._lock:
+            while self._pending and self._pending[0][0] <= seq:
+                self._pending.popleft()
+        return frame, seq, seq - last_seq - 1
+
     def _pipeline_loop(self) -> None:
+        if self.frame_ready is not None:
+            return self._delayed_pipeline_loop()
         seq = 0
         try:
             while not self._stop.is_set():
@@ -641,6 +680,31 @@ class Runner:
                 with self._lock:
                     self._dropped += dropped
                 seq = new_seq
+                out = self.process(frame, dropped)
+                for sink in self._sinks:
+                    sink.slot.put(out, out.t_ns)
+                self._processed_seq = seq
+                self._maybe_log()
+        finally:
+            self._pipeline_done.set()
+
+    def _delayed_pipeline_loop(self) -> None:
+        seq = 0
+        try:
+            while not self._stop.is_set():
+                got = self._next_ready(seq)
+                if got is None:
+                    with self._lock:
+                        empty = not any(s > seq for s, _ in self._pending)
+                    if (self.stop_on_source_end and self.sources and self._sources_done() and empty
+                            and self.frames.seq <= seq):
+                        break
+                    self._maybe_log()
+                    time.sleep(0.002)  # a new frame or tracker sample may make one ready
+                    continue
+                frame, seq, dropped = got
+                with self._lock:
+                    self._dropped += dropped
                 out = self.process(frame, dropped)
                 for sink in self._sinks:
                     sink.slot.put(out, out.t_ns)
