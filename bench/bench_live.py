@@ -37,7 +37,7 @@ def _one(run: str, size: tuple[int, int], frames: int) -> dict:
 
     import numpy as np
 
-    from endoar.geometry.transforms import invert_transform
+    from endoar.ar.stability import follow_scripted_annotation
     from endoar.pipeline.live import LiveTwinPipeline
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
@@ -52,25 +52,9 @@ def _one(run: str, size: tuple[int, int], frames: int) -> dict:
 
             estimator = DepthEstimator.from_files("fused", default_weights_dir() / WEIGHT_FILES["fused"], backend="onnx")
         pipe = LiveTwinPipeline(scene, traj, depth_path=path, seed=0, estimator=estimator)
-        cam = scene.camera
-        f = 0.5 * (cam.fx + cam.fy)
-        ann, errs, frame_cpu = None, [], []
-        for r in pipe:
-            frame_cpu.append(sum(r.stage_ms.values()))
-            if not r.pose.ok:
-                continue
-            if ann is None:
-                if r.depth_mm is not None:
-                    try:
-                        ann = pipe.click(cam.cx, cam.cy, label="bench")
-                    except Exception:  # no depth at the centre yet
-                        pass
-                continue
-            p = (invert_transform(r.true_world_from_camera) @ np.r_[ann.points_world[0], 1.0])[:3]
-            truth = cam.project(p[None], distort=True)[0] if p[2] > 1.0 else np.full(2, np.nan)
-            if np.all(np.isfinite(truth)) and 0 <= truth[0] < size[0] and 0 <= truth[1] < size[1]:
-                shown = next(q for q in r.projected if q.id == ann.id).pixels[0]
-                errs.append(float(np.linalg.norm(shown - truth) * p[2] / f))
+        frame_cpu = []
+        run = follow_scripted_annotation(pipe, label="bench",
+                                         on_result=lambda r: frame_cpu.append(sum(r.stage_ms.values())))
         lat = pipe.latency_summary()
     finally:
         scene.close()
@@ -84,7 +68,7 @@ def _one(run: str, size: tuple[int, int], frames: int) -> dict:
         "frame_cpu_p50_ms": float(np.median(frame_cpu)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "n_frames": len(frame_cpu),
-        "annotation_rpe_mm": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+        "annotation_rpe_mm": run.rpe_mm,
     }
 
 

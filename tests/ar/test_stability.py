@@ -68,3 +68,17 @@ def test_smoke_stability_figures(oracle_result, tmp_path):
         fig.savefig(tmp_path / name)
         plt.close(fig)
         assert (tmp_path / name).stat().st_size > 5000
+
+
+def test_feature_screen_error_is_eq_2_24_and_nan_out_of_view():
+    from endoar.ar.stability import screen_error_mm
+    from endoar.geometry.camera import CameraModel
+
+    cam = CameraModel.from_fov(90.0, (129, 129))  # f = 64.5 px, centre (64, 64), no distortion
+    point = np.array([0.0, 0.0, 20.0])
+    centre = cam.project(point[None])[0]
+    # 3 px off at 20 mm depth: 3 * 20 / 64.5 mm on the re-projected plane
+    assert screen_error_mm(point, centre + [3.0, 0.0], cam, np.eye(4)) == pytest.approx(3 * 20 / cam.fx, rel=1e-9)
+    assert screen_error_mm(point, centre, cam, np.eye(4)) == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(screen_error_mm([0.0, 0.0, -5.0], centre, cam, np.eye(4)))  # behind the lens
+    assert np.isnan(screen_error_mm([80.0, 0.0, 20.0], centre, cam, np.eye(4)))  # outside the image

@@ -71,6 +71,10 @@ def test_feature_warp_matches_truth(scene):
     coarse = warp_depth(d_a, CAM, invert_transform(w_from_b) @ w_from_a, refine=0)
     rel0 = np.abs(coarse[both] - d_b[both]) / d_b[both]
     assert rel0.mean() > rel.mean()
+    # the same warp from the two tracked poses directly
+    from endoar.depth.temporal import warp_depth_between
+
+    np.testing.assert_array_equal(warp_depth_between(d_a, CAM, w_from_a, w_from_b), warped)
 
 
 def test_feature_warp_identity_is_exact():

@@ -39,10 +39,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from endoar.ar.annotations import depth_at
+from endoar.errors import EndoarError
 from endoar.geometry.transforms import invert_transform
+from endoar.registration.errors import reprojection_error_mm
 
 __all__ = ["THESIS_STABILITY", "StabilityTrial", "StabilityResult", "sphere_target", "run_trial", "evaluate_stability",
-           "stability_figures", "latency_lag_ms"]
+           "stability_figures", "latency_lag_ms", "screen_error_mm", "ScriptedAnnotationRun", "follow_scripted_annotation"]
 
 logger = logging.getLogger(__name__)
 
@@ -223,6 +225,79 @@ def latency_lag_ms(trajectory, times_s, positions_mm, max_ms: float = 200.0) -> 
         if den > 0:
             return float(lags[i] + 0.5 * (a - c) / den)
     return float(lags[i])
+
+
+def screen_error_mm(point_world, drawn_px, camera, true_world_from_camera) -> float:
+    """How far an annotation drawn at `drawn_px` is from where its point truly projects, mm (eq. 2.24).
+
+    Args:
+        point_world: (3,) the annotation's point, mm, world frame.
+        drawn_px: (2,) where the overlay drew it (raw, distorted pixels), px.
+        camera: the view's true CameraModel.
+        true_world_from_camera: (4, 4) the true camera pose, mm.
+
+    Returns:
+        The pixel error scaled to the re-projected plane at the point's true depth, mm; NaN when the
+        point is out of view (behind or within 1 mm of the lens, or outside the image).
+    """
+    p = (invert_transform(np.asarray(true_world_from_camera)) @ np.r_[np.asarray(point_world, dtype=np.float64), 1.0])[:3]
+    if not p[2] > 1.0:
+        return float("nan")
+    truth = camera.project(p[None], distort=True)[0]
+    if not (np.all(np.isfinite(truth)) and 0 <= truth[0] < camera.width and 0 <= truth[1] < camera.height):
+        return float("nan")
+    err_px = float(np.linalg.norm(np.asarray(drawn_px, dtype=np.float64) - truth))
+    return float(reprojection_error_mm(err_px, p[2], 0.5 * (camera.fx + camera.fy)))
+
+
+@dataclass(frozen=True, eq=False)
+class ScriptedAnnotationRun:
+    """A live run with one annotation clicked at the image centre once depth was ready.
+
+    Attributes:
+        annotation: the placed Annotation (None: never placed).
+        errors_mm: (K,) `screen_error_mm` in every later frame where it was in view, mm.
+        n_not_ok: frames whose pose was not OK.
+    """
+
+    annotation: object
+    errors_mm: np.ndarray
+    n_not_ok: int
+
+    @property
+    def rpe_mm(self) -> float | None:
+        return float(np.sqrt(np.mean(self.errors_mm**2))) if len(self.errors_mm) else None
+
+
+def follow_scripted_annotation(pipe, label: str | None = "target", on_result=None) -> ScriptedAnnotationRun:
+    """Step a `LiveTwinPipeline` to its end, click the image centre once depth is ready (`label` None: never)
+    and measure the annotation against the ground truth in every later frame.
+
+    Args:
+        pipe: a LiveTwinPipeline.
+        label: the annotation's label; None places none.
+        on_result: optional callback(LiveResult), called first for every frame (pacing, progress, timing).
+    """
+    cam = pipe.camera
+    annotation, errs, n_not_ok = None, [], 0
+    for r in pipe:
+        if on_result is not None:
+            on_result(r)
+        if not r.pose.ok:
+            n_not_ok += 1
+            continue
+        if annotation is None:
+            if label is not None and r.depth_mm is not None:
+                try:
+                    annotation = pipe.click(cam.cx, cam.cy, label=label)
+                except EndoarError:
+                    pass  # no depth at the centre yet: try the next frame
+            continue
+        shown = next(p for p in r.projected if p.id == annotation.id).pixels[0]
+        e = screen_error_mm(annotation.points_world[0], shown, cam, r.true_world_from_camera)
+        if np.isfinite(e):
+            errs.append(e)
+    return ScriptedAnnotationRun(annotation, np.asarray(errs, dtype=np.float64), n_not_ok)
 
 
 def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=None, seed: int = 0,

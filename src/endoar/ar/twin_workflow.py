@@ -66,7 +66,7 @@ from endoar.geometry.transforms import (
     transform_points,
 )
 from endoar.registration.acquisition import detect_dwells, require_dwell_count, tip_in_reference
-from endoar.registration.errors import RegistrationReport, evaluate_registration
+from endoar.registration.errors import RegistrationReport, evaluate_registration, reprojection_error_mm
 from endoar.registration.points import PointRegistration, register_points
 
 __all__ = [
@@ -886,7 +886,7 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
                 if not seen.any():
                     continue
                 e_px = np.linalg.norm(np.asarray(proj.pixels)[seen] - px_true[seen], axis=1)
-                e_mm = e_px * z[seen] / f_true
+                e_mm = reprojection_error_mm(e_px, z[seen], f_true)
                 row_px[j] = float(np.sqrt(np.mean(e_px**2)))
                 row_mm[j] = float(np.sqrt(np.mean(e_mm**2)))
         err_rows_mm.append(row_mm)

@@ -27,12 +27,8 @@ class DepthPathOpt(str, Enum):
     oracle = "oracle"
 
 
-def _size(spec: str) -> tuple[int, int]:
-    """WIDTHxHEIGHT, bounded to what a CPU evaluation can render (32-1024 px)."""
-    w, h = parse_size(spec)
-    if not (32 <= w <= 1024 and 32 <= h <= 1024):
-        raise UserError(f"--size: expected width and height in [32, 1024] px, got {spec!r}")
-    return w, h
+#: image sizes a CPU evaluation can render, px
+SIZE_LIMITS = (32, 1024)
 
 
 @app.command("stability")
@@ -67,7 +63,7 @@ def stability(
         raise UserError(f"--trials: expected 1..50, got {trials}")
     if not amplitude_mm > 0 or cycles < 1:
         raise UserError(f"--amplitude / --cycles: expected > 0 mm and >= 1, got {amplitude_mm} / {cycles}")
-    image_size = _size(size)
+    image_size = parse_size(size, *SIZE_LIMITS)
     result = evaluate_stability(path=path.value, trials=trials, seed=seed, image_size=image_size,
                                 ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles)
     data = result.to_dict()
@@ -123,10 +119,9 @@ def live(
     """
     import time as _time
 
-    import numpy as np
+    from rich.progress import Progress
 
-    from endoar.errors import EndoarError
-    from endoar.geometry.transforms import invert_transform
+    from endoar.ar.stability import follow_scripted_annotation
     from endoar.pipeline.live import LiveTwinPipeline
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
@@ -139,7 +134,7 @@ def live(
         raise UserError(f"--slicer-port: expected 0-65535, got {slicer_port}")
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
-    w, h = _size(size)
+    w, h = parse_size(size, *SIZE_LIMITS)
     twin = TwinScene.named(scene.value, seed=seed, image_size=(w, h))
     bridge = recorder = None
     try:
@@ -164,37 +159,19 @@ def live(
             record.parent.mkdir(parents=True, exist_ok=True)
             recorder = McapRecorder(record, image_format="jpeg", metadata={"source": "endoar ar live"})
         pipe = LiveTwinPipeline(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge)
-        cam = twin.camera
-        f = 0.5 * (cam.fx + cam.fy)
-        annotation, errs, n_not_ok = None, [], 0
         start = _time.perf_counter()
-        from rich.progress import Progress
-
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
-            for r in pipe:
+
+            def on_result(r) -> None:
                 progress.advance(task)
                 if realtime:
                     _time.sleep(max(0.0, r.t_ns / 1e9 - (_time.perf_counter() - start)))
-                if not r.pose.ok:
-                    n_not_ok += 1
-                    continue
-                if annotation is None:
-                    if annotate and r.depth_mm is not None:
-                        try:
-                            annotation = pipe.click(cam.cx, cam.cy, label="target")
-                        except EndoarError:
-                            pass  # no depth at the centre yet: try the next frame
-                    continue
-                p_cam = (invert_transform(r.true_world_from_camera) @ np.r_[annotation.points_world[0], 1.0])[:3]
-                truth = cam.project(p_cam[None], distort=True)[0] if p_cam[2] > 1.0 else np.full(2, np.nan)
-                if not (np.all(np.isfinite(truth)) and 0 <= truth[0] < w and 0 <= truth[1] < h):
-                    continue  # flown past: the annotation is out of view
-                shown = next(p for p in r.projected if p.id == annotation.id).pixels[0]
-                errs.append(np.linalg.norm(shown - truth) * p_cam[2] / f)
+
+            run = follow_scripted_annotation(pipe, label="target" if annotate else None, on_result=on_result)
         data = {
-            "n_frames": len(traj), "n_not_ok": n_not_ok, "n_annotations": len(pipe.annotations),
-            "annotation_rpe_mm": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+            "n_frames": len(traj), "n_not_ok": run.n_not_ok, "n_annotations": len(pipe.annotations),
+            "annotation_rpe_mm": run.rpe_mm,
             "latency": pipe.latency_summary(), "path": path.value, "image_size": [w, h],
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
@@ -210,7 +187,7 @@ def live(
         emit(data, True)
     else:
         lat = data["latency"]
-        emit({"frames": data["n_frames"], "not OK": n_not_ok, "annotation RPE (mm)": data["annotation_rpe_mm"],
+        emit({"frames": data["n_frames"], "not OK": data["n_not_ok"], "annotation RPE (mm)": data["annotation_rpe_mm"],
               "capture->display p50 (ms)": lat["capture_to_display"]["p50_ms"],
               "capture->depth p50 (ms)": lat["capture_to_depth"]["p50_ms"], "slicer": data["slicer"],
               "record": data["record"]}, False, title="ar live")

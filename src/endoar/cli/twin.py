@@ -37,14 +37,14 @@ class Kind(str, Enum):
     look_around = "look-around"
 
 
-def parse_size(spec: str) -> tuple[int, int]:
-    """'256x256' -> (256, 256) (width x height, px)."""
+def parse_size(spec: str, lo: int = 8, hi: int = 4096) -> tuple[int, int]:
+    """'256x256' -> (256, 256) (width x height, px), each in [lo, hi]."""
     try:
         w, h = (int(v) for v in spec.lower().split("x"))
     except ValueError:
         raise UserError(f"--size: expected WIDTHxHEIGHT such as 256x256, got {spec!r}") from None
-    if not (8 <= w <= 4096 and 8 <= h <= 4096):
-        raise UserError(f"--size: expected width and height in [8, 4096] px, got {spec!r}")
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise UserError(f"--size: expected width and height in [{lo}, {hi}] px, got {spec!r}")
     return w, h
 
 

@@ -190,6 +190,23 @@ def warp_depth(depth_src_mm, camera: CameraModel, dst_from_src, refine: int = 2)
     return out.astype(np.float32)
 
 
+def warp_depth_between(depth_src_mm, camera: CameraModel, world_from_src, world_from_dst, refine: int = 2) -> np.ndarray:
+    """`warp_depth` from the two views' tracked poses: dst_from_src = inv(world_from_dst) @ world_from_src.
+
+    Args:
+        depth_src_mm: (H, W) z-depth in the source camera, mm.
+        camera: the camera of both views.
+        world_from_src, world_from_dst: (4, 4) camera poses in a common (tracker/world) frame, mm.
+        refine: as `warp_depth`.
+
+    Returns:
+        (H, W) float32 z-depth in the destination camera, mm; NaN where nothing maps.
+    """
+    dst_from_src = invert_transform(check_transform(world_from_dst, name="world_from_dst")) @ check_transform(
+        world_from_src, name="world_from_src")
+    return warp_depth(depth_src_mm, camera, dst_from_src, refine=refine)
+
+
 # -- scale from motion -------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ScaleEstimate:

@@ -55,7 +55,7 @@ from endoar.ar.annotations import AnnotationStore, place_annotation, place_polyl
 from endoar.ar.overlay import HudInfo, OverlayLayers, OverlayScene, render_overlay
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.camera import CameraModel
-from endoar.geometry.transforms import check_transform, invert_transform
+from endoar.geometry.transforms import check_transform
 from endoar.pipeline.records import DepthFrame, TrackingSample, VideoFrame, now_ns
 from endoar.pipeline.runner import AsyncResult, AsyncStage, LiveFrame, Runner, Stage, pose_stage, undistort_stage
 from endoar.pipeline.sync import PoseBuffer, SyncedPose, SyncStatus
@@ -463,7 +463,7 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
     if undistort:
         stages.append(undistort_stage(camera))
     if estimator is not None:
-        from endoar.depth.temporal import TemporalDepthFilter, warp_depth
+        from endoar.depth.temporal import TemporalDepthFilter, warp_depth_between
 
         filt = TemporalDepthFilter(view_camera) if temporal_filter else None
         stages.append(AsyncStage(_depth_function(estimator, view_camera, filt), name="depth"))
@@ -476,8 +476,8 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
             depth, aligned = est.depth_mm, res.source_t_ns == frame.t_ns
             pose = _pose(frame)
             if not aligned and warp and pose.ok and est.world_from_camera is not None:
-                current_from_source = invert_transform(np.asarray(pose.world_from_tool)) @ est.world_from_camera
-                depth = warp_depth(est.depth_mm, view_camera, current_from_source, refine=int(warp_refine))
+                depth = warp_depth_between(est.depth_mm, view_camera, est.world_from_camera, pose.world_from_tool,
+                                           refine=int(warp_refine))
                 aligned = True
             return frame.with_data(depth_mm=depth, depth_t_ns=res.source_t_ns, depth_aligned=aligned)
 
@@ -520,17 +520,16 @@ def build_ar_runner(video=None, tracker=None, *, camera: CameraModel, sensor_fro
     if bridge is not None:
         slicer = _SlicerSink(bridge)
         all_sinks.append(slicer)
-    ready = None
-    if delay_line:
-        lat_ns, max_wait_ns = int(round(lat * 1e9)), int(round(float(wait_ms) * 1e6))
+    lat_ns, max_wait_ns = int(round(lat * 1e9)), int(round(float(wait_ms) * 1e6))
 
-        def ready(frame) -> bool:  # its bracketing sample is in, or it has waited long enough
-            newest = buffer.latest_t_ns()
-            return (newest is not None and newest >= frame.t_ns + lat_ns) or clock() - frame.t_ns >= max_wait_ns
+    def pose_arrived(frame) -> bool:  # delay line: its bracketing sample is in, or it waited long enough
+        newest = buffer.latest_t_ns()
+        return (newest is not None and newest >= frame.t_ns + lat_ns) or clock() - frame.t_ns >= max_wait_ns
 
     runner = ARRunner(annotations=store, camera=view_camera, distort=distort, buffer=buffer, recorder=recorder,
                       sources=sources, stages=stages, sinks=all_sinks, buffers=[buffer], clock=clock,
-                      log_every_s=log_every_s, stop_on_source_end=stop_on_source_end, frame_ready=ready)
+                      log_every_s=log_every_s, stop_on_source_end=stop_on_source_end,
+                      frame_ready=pose_arrived if delay_line else None)
     if slicer is not None:
         slicer.runner = runner
     return runner

@@ -347,10 +347,10 @@ class LiveTwinPipeline:
         if latest is not None:
             depth = latest.depth_mm
             if self.warp and latest.t_ns != t_c and pose.ok and latest.world_from_camera is not None:
-                from endoar.depth.temporal import warp_depth
+                from endoar.depth.temporal import warp_depth_between
 
-                cur_from_src = invert_transform(np.asarray(pose.world_from_tool)) @ latest.world_from_camera
-                depth = warp_depth(latest.depth_mm, self.camera, cur_from_src, refine=1)
+                depth = warp_depth_between(latest.depth_mm, self.camera, latest.world_from_camera,
+                                           pose.world_from_tool, refine=1)
         self._time("warp", 1e3 * (time.perf_counter() - c0), ms)
 
         # annotations

@@ -662,45 +662,29 @@ class Runner:
                 self._pending.popleft()
         return frame, seq, seq - last_seq - 1
 
-    def _pipeline_loop(self) -> None:
+    def _take(self, seq: int) -> tuple[VideoFrame, int, int] | None:
+        """(frame, its seq, frames dropped since `seq`) of the next frame to process, or None for now."""
         if self.frame_ready is not None:
-            return self._delayed_pipeline_loop()
+            got = self._next_ready(seq)
+            if got is None:
+                time.sleep(0.002)  # a new frame or tracker sample may make one ready
+            return got
+        got = self.frames.wait_newer(seq, 0.02)
+        if got is None:
+            return None
+        frame, _t, new_seq = got
+        return frame, new_seq, new_seq - seq - 1
+
+    def _pipeline_loop(self) -> None:
         seq = 0
         try:
             while not self._stop.is_set():
-                got = self.frames.wait_newer(seq, 0.02)
+                got = self._take(seq)
                 if got is None:
                     if (self.stop_on_source_end and self.sources and self._sources_done()
                             and self.frames.seq <= seq):
                         break
                     self._maybe_log()
-                    continue
-                frame, _t, new_seq = got
-                dropped = new_seq - seq - 1
-                with self._lock:
-                    self._dropped += dropped
-                seq = new_seq
-                out = self.process(frame, dropped)
-                for sink in self._sinks:
-                    sink.slot.put(out, out.t_ns)
-                self._processed_seq = seq
-                self._maybe_log()
-        finally:
-            self._pipeline_done.set()
-
-    def _delayed_pipeline_loop(self) -> None:
-        seq = 0
-        try:
-            while not self._stop.is_set():
-                got = self._next_ready(seq)
-                if got is None:
-                    with self._lock:
-                        empty = not any(s > seq for s, _ in self._pending)
-                    if (self.stop_on_source_end and self.sources and self._sources_done() and empty
-                            and self.frames.seq <= seq):
-                        break
-                    self._maybe_log()
-                    time.sleep(0.002)  # a new frame or tracker sample may make one ready
                     continue
                 frame, seq, dropped = got
                 with self._lock:
