@@ -74,6 +74,13 @@ def _register_subapps() -> None:
         app.add_typer(ar.app, name="ar")
     except ImportError as exc:  # pragma: no cover - only while a layer is missing
         logger.debug("ar commands unavailable: %s", exc)
+    try:  # chapter 3: the soft robot twin and the FBG pose model
+        from endoar.cli import fusion, robot
+
+        app.add_typer(robot.app, name="robot")
+        app.add_typer(fusion.app, name="fusion")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("robot / fusion commands unavailable: %s", exc)
     try:  # the browser UI (its FastAPI / uvicorn imports stay inside the command)
         from endoar.cli import serve
 

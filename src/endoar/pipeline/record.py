@@ -7,7 +7,8 @@ with a JSON-Schema (`jsonschema` encoding), so Foxglove Studio opens the file di
 - `/tf`           `foxglove.FrameTransforms` the OK tools as frames `tracker -> <tool>` (metres, Foxglove's unit);
 - `/video`        `foxglove.CompressedImage` PNG (lossless) or JPEG, base64 in `data`;
 - `/depth`        `foxglove.RawImage` 32FC1 (float32 mm, NaN invalid) or `foxglove.CompressedImage` 16-bit PNG in um;
-- `/annotations`  `endoar.Annotation`, `/events` `foxglove.Log`, `/ground_truth` `endoar.TrackingSample`.
+- `/annotations`  `endoar.Annotation`, `/events` `foxglove.Log`, `/ground_truth` `endoar.TrackingSample`;
+- `/fbg`          `endoar.FBGSample`         Bragg wavelengths and shifts of one fibre's gratings, pm (null = peak lost).
 
 Crash safety: the MCAP summary is only written at `close()`. The recorder therefore writes small chunks and
 finishes + flushes the current chunk to the OS every `flush_interval_s` (0.5 s) or `flush_every` messages,
@@ -38,6 +39,7 @@ from typing import Any, Iterable, Iterator, Mapping
 import cv2
 import numpy as np
 
+from endoar.devices.fbg import FBGSample
 from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import quat_xyzw_from_transform
 from endoar.pipeline.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame, now_ns
@@ -54,6 +56,8 @@ __all__ = [
     "read_tracking",
     "read_video",
     "read_depth",
+    "read_fbg",
+    "TOPIC_FBG",
     "recording_info",
     "SCHEMAS",
     "TOPIC_TRACKING",
@@ -73,6 +77,7 @@ TOPIC_DEPTH = "/depth"
 TOPIC_ANNOTATIONS = "/annotations"
 TOPIC_EVENTS = "/events"
 TOPIC_GROUND_TRUTH = "/ground_truth"
+TOPIC_FBG = "/fbg"
 DEFAULT_REPLAY_TOPICS = (TOPIC_TRACKING, TOPIC_VIDEO, TOPIC_DEPTH)
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -196,6 +201,18 @@ SCHEMAS: dict[str, dict] = {
                     "required": ["name", "status", "tracker_from_tool"],
                 },
             },
+        },
+    ),
+    "endoar.FBGSample": _schema(
+        "endoar.FBGSample",
+        "One interrogator reading of all gratings of a fibre (endoar.devices.fbg.FBGSample)",
+        {
+            "timestamp": {**_TIME, "description": "t_ns as sec/nsec"},
+            **_EXTRA,
+            "wavelength_pm": {"type": "array", "items": {"type": ["number", "null"]},
+                              "description": "Bragg peak wavelengths, pm; null where the peak was lost"},
+            "shift_pm": {"type": "array", "items": {"type": ["number", "null"]},
+                         "description": "shifts from the reference spectrum (robot at rest), pm; null where lost"},
         },
     ),
     "endoar.Annotation": _schema(
@@ -514,6 +531,8 @@ class McapRecorder:
             return self.write_video(item)
         if isinstance(item, DepthFrame):
             return self.write_depth(item)
+        if isinstance(item, FBGSample):
+            return self.write_fbg(item)
         if not isinstance(item, str):
             raise DataError(f"item: expected a TrackingSample, VideoFrame, DepthFrame or a topic name, got {type(item).__name__}")
         if not item.startswith("/"):
@@ -637,6 +656,17 @@ class McapRecorder:
         payload = {**common, "format": "png", "depth_encoding": "png16_um",
                    "data": base64.b64encode(buf.tobytes()).decode("ascii")}
         self._add(topic, "foxglove.CompressedImage", payload, t)
+
+    def write_fbg(self, sample: FBGSample, topic: str = TOPIC_FBG) -> None:
+        """Record one FBGSample (wavelengths and shifts in pm; a lost peak is null)."""
+        if not isinstance(sample, FBGSample):
+            raise DataError(f"sample: expected an FBGSample, got {type(sample).__name__}")
+        t = _check_t_ns(sample.t_ns, "sample.t_ns")
+        self._add(topic, "endoar.FBGSample", {
+            "timestamp": _stamp(t), "t_ns": t, "frame_number": int(sample.frame_number),
+            "device_time_s": None if sample.device_time_s is None else _num(sample.device_time_s),
+            "wavelength_pm": [_num(v) for v in sample.wavelength_pm], "shift_pm": [_num(v) for v in sample.shift_pm],
+        }, t)
 
     def write_annotation(self, annotation: Mapping, t_ns: int | None = None, topic: str = TOPIC_ANNOTATIONS) -> None:
         """Record a free-form annotation (JSON object; numpy converted, NaN -> null) at `t_ns` (default now)."""
@@ -897,6 +927,20 @@ def _tracking_from_payload(p: Mapping, where: str) -> TrackingSample:
         raise DataError(f"{where}: malformed endoar.TrackingSample ({type(exc).__name__}: {exc})") from None
 
 
+def _fbg_from_payload(p: Mapping, where: str) -> FBGSample:
+    try:
+        wl = [np.nan if v is None else float(v) for v in p["wavelength_pm"]]
+        shift = [np.nan if v is None else float(v) for v in p["shift_pm"]]
+        if len(wl) != len(shift) or not wl:
+            raise ValueError(f"{len(wl)} wavelengths and {len(shift)} shifts")
+        if not all(math.isfinite(v) or math.isnan(v) for v in wl + shift):
+            raise ValueError("infinite wavelength or shift")
+        dev = p.get("device_time_s")
+        return FBGSample(int(p["t_ns"]), int(p["frame_number"]), wl, shift, None if dev is None else float(dev))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"{where}: malformed endoar.FBGSample ({type(exc).__name__}: {exc})") from None
+
+
 def _int_or(p: Mapping, key: str, default: int) -> int:
     v = p.get(key)
     return default if v is None else int(v)
@@ -916,6 +960,8 @@ def decode_message(msg: RecordedMessage) -> TrackingSample | VideoFrame | DepthF
     p = msg.payload
     if msg.schema_name == "endoar.TrackingSample":
         return _tracking_from_payload(p, where)
+    if msg.schema_name == "endoar.FBGSample":
+        return _fbg_from_payload(p, where)
     if msg.schema_name not in ("foxglove.CompressedImage", "foxglove.RawImage") or not isinstance(p, Mapping):
         return msg
     try:
@@ -983,6 +1029,11 @@ def read_video(path, topic: str = TOPIC_VIDEO, *, strict: bool = False) -> list[
 def read_depth(path, topic: str = TOPIC_DEPTH, *, strict: bool = False) -> list[DepthFrame]:
     """All DepthFrames of `topic` (decoded)."""
     return _read_typed(path, topic, DepthFrame, "depth frames", strict)
+
+
+def read_fbg(path, topic: str = TOPIC_FBG, *, strict: bool = False) -> list[FBGSample]:
+    """All FBGSamples of `topic` in file order."""
+    return _read_typed(path, topic, FBGSample, "FBG samples", strict)
 
 
 # ----------------------------------------------------------------------------------------------------------------
