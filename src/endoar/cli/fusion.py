@@ -2,6 +2,84 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
+from endoar.cli.common import UserError, emit
+
 app = typer.Typer(help="FBG pose model and visual-strain fusion (thesis chapter 3).", no_args_is_help=True)
+
+
+@app.command("elm")
+def elm(
+    data: Path = typer.Option(..., "--data", help="A recording with /fbg and /ground_truth (tool 'tip'), e.g. from `endoar robot sim`."),
+    n_init: int = typer.Option(450, "--init", help="Samples of the initial (Moore-Penrose / ridge) fit (thesis: 450)."),
+    n_nodes: int = typer.Option(200, "--nodes", help="RBF hidden nodes (thesis: 200)."),
+    forgetting: float = typer.Option(1.0, "--forgetting", help="Forgetting factor w in (0, 1] of the online update (FOS-ELM)."),
+    labels_noise_mm: float = typer.Option(0.0, "--labels-noise-mm", help="Camera-like noise on the labels the model learns from, mm per axis."),
+    labels_noise_deg: float = typer.Option(0.0, "--labels-noise-deg", help="Rotation noise on the labels, deg per axis."),
+    no_update: bool = typer.Option(False, "--no-update", help="Frozen-model ablation: no online updates."),
+    stride: int = typer.Option(1, "--stride", help="Use every k-th FBG sample (e.g. 5: 100 Hz -> the thesis's 20 Hz)."),
+    tool: str = typer.Option("tip", "--tool", help="Ground-truth tool whose pose is learned (tip | camera)."),
+    seed: int = typer.Option(0, "--seed", help="Centre selection and label-noise seed."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
+) -> None:
+    """Fit the FBG -> tip-pose ELM on the first --init samples (recorded ground truth as labels), then run online
+    over the rest: each sample is predicted before the model is updated with it, so every score is out-of-sample.
+
+    JSON keys: position_rmse_mm, position_max_mm, orientation_rmse_deg, update_ms, predict_ms (medians), n_init,
+    n_nodes, n_online; plus position_mae_mm, n_invalid (samples with a lost peak, skipped), in_sample_rmse_mm (the
+    thesis's kind of number, for comparison only), std_error_correlation, change (before/after/recovery around a
+    temperature step, when the recording has one), thesis.
+    """
+    import math
+
+    import numpy as np
+
+    from endoar.fusion.online import noisy_labels, run_online
+    from endoar.pipeline.record import TOPIC_FBG, TOPIC_GROUND_TRUTH, iter_messages, read_fbg, read_tracking
+
+    if not data.is_file():
+        raise UserError(f"--data: no such file {data}")
+    if n_init < 10 or n_nodes < 1 or not (0 < forgetting <= 1) or stride < 1:
+        raise UserError("need --init >= 10, --nodes >= 1, 0 < --forgetting <= 1, --stride >= 1")
+    if not (math.isfinite(labels_noise_mm) and labels_noise_mm >= 0 and math.isfinite(labels_noise_deg) and labels_noise_deg >= 0):
+        raise UserError("need --labels-noise-mm >= 0 and --labels-noise-deg >= 0")
+    fbg = read_fbg(data, TOPIC_FBG)
+    if not fbg:
+        raise UserError(f"{data}: no FBG samples on {TOPIC_FBG}")
+    truth_by_t = {}
+    for sample in read_tracking(data, TOPIC_GROUND_TRUTH):
+        pose = sample.pose(tool)
+        if pose.ok:
+            truth_by_t[sample.t_ns] = pose.tracker_from_tool
+    pairs = [(s, truth_by_t[s.t_ns]) for s in fbg[::stride] if s.t_ns in truth_by_t]
+    if len(pairs) <= n_init:
+        raise UserError(f"{data}: {len(pairs)} FBG samples with ground truth of tool {tool!r}; need more than --init {n_init}")
+    n_gratings = {len(s.shift_pm) for s, _ in pairs}
+    if len(n_gratings) != 1:
+        raise UserError(f"{data}: FBG samples with different numbers of gratings {sorted(n_gratings)}")
+    shifts = np.stack([s.shift_pm for s, _ in pairs])
+    poses = np.stack([p for _, p in pairs])
+    t0 = pairs[0][0].t_ns
+    t_s = np.array([(s.t_ns - t0) * 1e-9 for s, _ in pairs])
+    change_s = None
+    temps = [(m.t_ns, m.payload.get("temperature_k")) for m in iter_messages(data, ["/robot/state"])]
+    temps = [(t, v) for t, v in temps if isinstance(v, (int, float))]
+    if temps:  # scoring only (the model never sees it): where the body temperature stepped by > 1 K
+        base = temps[0][1]
+        stepped = [t for t, v in temps if abs(v - base) > 1.0]
+        if stepped:
+            change_s = (stepped[0] - t0) * 1e-9
+    labels = noisy_labels(poses, labels_noise_mm, labels_noise_deg, seed + 1) if (labels_noise_mm or labels_noise_deg) else None
+    result = run_online(shifts, poses, t_s, n_init=n_init, n_nodes=n_nodes, forgetting=forgetting, update=not no_update,
+                        labels_from_tip=labels, change_s=change_s, seed=seed)
+    out = result.to_dict()
+    out.update(
+        labels_noise_mm=labels_noise_mm, labels_noise_deg=labels_noise_deg, forgetting=forgetting, stride=stride,
+        evaluation="prequential: each online sample predicted before its update (out-of-sample)",
+        thesis={"in_sample_mean_error_mm": 8.28e-4, "note": "thesis section 3.3.3 reports an in-sample fit, not an accuracy"},
+        data=str(data),
+    )
+    emit(out, as_json, title="FBG pose model (ELM)")
