@@ -43,13 +43,14 @@ def test_robot_sim_contract(recording):
 def test_fusion_elm_contract_and_ablation(recording):
     out, _ = recording
     keys = ("position_rmse_mm", "position_max_mm", "orientation_rmse_deg", "update_ms", "predict_ms", "n_init", "n_nodes", "n_online")
-    online = run("fusion", "elm", "--data", str(out), "--init", "300", "--nodes", "100", "--json")
-    frozen = run("fusion", "elm", "--data", str(out), "--init", "300", "--nodes", "100", "--no-update", "--json")
+    online = run("fusion", "elm", "--data", str(out), "--init", "150", "--nodes", "100", "--json")
+    frozen = run("fusion", "elm", "--data", str(out), "--init", "150", "--nodes", "100", "--no-update", "--json")
     assert online.returncode == 0 and frozen.returncode == 0, online.stderr + frozen.stderr
     a, b = json.loads(online.stdout), json.loads(frozen.stdout)
     for key in keys:
         assert key in a and key in b
-    assert a["n_init"] == 300 and a["n_nodes"] == 100 and a["n_online"] == 901
+    # labels at 20 Hz: the 150th label is FBG sample 745; every FBG sample after it is scored, 91 labels update
+    assert a["n_init"] == 150 and a["n_nodes"] == 100 and a["n_online"] == 455 and a["n_updates"] == 91
     # online updates beat the frozen model on the samples it has not seen yet
     assert a["position_rmse_mm"] < 0.5 * b["position_rmse_mm"]
     assert a["change"]["change_s"] == pytest.approx(6.0, abs=0.02)  # the temperature step of the scenario

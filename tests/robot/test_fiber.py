@@ -76,3 +76,16 @@ def test_strain_transfer_and_saturation():
     assert transfer(1e-4) == pytest.approx(transfer.factor * 1e-4, rel=1e-6)  # linear when small
     assert transfer(-1e-4) == pytest.approx(-transfer.factor * transfer.compression_ratio * 1e-4, rel=1e-6)
     assert 0.0079 < transfer(10.0) <= transfer.saturation < 0.01  # never beyond silica's ~1 %
+
+
+def test_surface_points_lie_on_the_deformed_body():
+    from endoar.robot.continuum import backbone_from_arc
+    from endoar.robot.fiber import surface_points
+
+    arc = Arc(1 / 100.0, 1.1, 95.0)
+    s, theta = FIBER.material_coordinates(FIBER.fiber_positions_mm())
+    pts = surface_points(arc, s, theta, reference_length_mm=90.0, radius_mm=10.0)
+    frames = backbone_from_arc(arc, s.reshape(-1) * 95.0 / 90.0)
+    offset = pts.reshape(-1, 3) - frames[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=1), 10.0, rtol=1e-12)  # on the surface
+    np.testing.assert_allclose(np.einsum("ni,ni->n", offset, frames[:, :3, 2]), 0.0, atol=1e-9)  # in the section plane

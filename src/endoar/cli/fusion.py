@@ -20,13 +20,17 @@ def elm(
     labels_noise_mm: float = typer.Option(0.0, "--labels-noise-mm", help="Camera-like noise on the labels the model learns from, mm per axis."),
     labels_noise_deg: float = typer.Option(0.0, "--labels-noise-deg", help="Rotation noise on the labels, deg per axis."),
     no_update: bool = typer.Option(False, "--no-update", help="Frozen-model ablation: no online updates."),
-    stride: int = typer.Option(1, "--stride", help="Use every k-th FBG sample (e.g. 5: 100 Hz -> the thesis's 20 Hz)."),
+    label_rate_hz: float = typer.Option(20.0, "--label-rate", help="Rate of the labels (camera / SLAM poses), Hz; the thesis's 50 ms step = 20. 0 = every FBG sample labelled."),
     tool: str = typer.Option("tip", "--tool", help="Ground-truth tool whose pose is learned (tip | camera)."),
     seed: int = typer.Option(0, "--seed", help="Centre selection and label-noise seed."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Fit the FBG -> tip-pose ELM on the first --init samples (recorded ground truth as labels), then run online
     over the rest: each sample is predicted before the model is updated with it, so every score is out-of-sample.
+
+    Labels come at --label-rate (a camera's poses; the thesis updated every 50 ms): the initial fit takes the first
+    --init labelled samples, updates happen at labelled samples, and every FBG sample after the fit is predicted
+    and scored (n_online). n_updates counts the updates.
 
     JSON keys: position_rmse_mm, position_max_mm, orientation_rmse_deg, update_ms, predict_ms (medians), n_init,
     n_nodes, n_online; plus position_mae_mm, n_invalid (samples with a lost peak, skipped), in_sample_rmse_mm (the
@@ -37,13 +41,13 @@ def elm(
 
     import numpy as np
 
-    from endoar.fusion.online import noisy_labels, run_online
+    from endoar.fusion.online import label_mask_at_rate, noisy_labels, run_online
     from endoar.pipeline.record import TOPIC_FBG, TOPIC_GROUND_TRUTH, iter_messages, read_fbg, read_tracking
 
     if not data.is_file():
         raise UserError(f"--data: no such file {data}")
-    if n_init < 10 or n_nodes < 1 or not (0 < forgetting <= 1) or stride < 1:
-        raise UserError("need --init >= 10, --nodes >= 1, 0 < --forgetting <= 1, --stride >= 1")
+    if n_init < 10 or n_nodes < 1 or not (0 < forgetting <= 1) or not (0 <= label_rate_hz <= 1e5):
+        raise UserError("need --init >= 10, --nodes >= 1, 0 < --forgetting <= 1, 0 <= --label-rate <= 1e5")
     if not (math.isfinite(labels_noise_mm) and labels_noise_mm >= 0 and math.isfinite(labels_noise_deg) and labels_noise_deg >= 0):
         raise UserError("need --labels-noise-mm >= 0 and --labels-noise-deg >= 0")
     fbg = read_fbg(data, TOPIC_FBG)
@@ -54,7 +58,7 @@ def elm(
         pose = sample.pose(tool)
         if pose.ok:
             truth_by_t[sample.t_ns] = pose.tracker_from_tool
-    pairs = [(s, truth_by_t[s.t_ns]) for s in fbg[::stride] if s.t_ns in truth_by_t]
+    pairs = [(s, truth_by_t[s.t_ns]) for s in fbg if s.t_ns in truth_by_t]
     if len(pairs) <= n_init:
         raise UserError(f"{data}: {len(pairs)} FBG samples with ground truth of tool {tool!r}; need more than --init {n_init}")
     n_gratings = {len(s.shift_pm) for s, _ in pairs}
@@ -73,12 +77,14 @@ def elm(
         if stepped:
             change_s = (stepped[0] - t0) * 1e-9
     labels = noisy_labels(poses, labels_noise_mm, labels_noise_deg, seed + 1) if (labels_noise_mm or labels_noise_deg) else None
-    result = run_online(shifts, poses, t_s, n_init=n_init, n_nodes=n_nodes, forgetting=forgetting, update=not no_update,
-                        labels_from_tip=labels, change_s=change_s, seed=seed)
+    result, _ = run_online(shifts, poses, t_s, n_init=n_init, n_nodes=n_nodes, forgetting=forgetting, update=not no_update,
+                        labels_from_tip=labels, label_mask=label_mask_at_rate(t_s, label_rate_hz), change_s=change_s,
+                        seed=seed)
     out = result.to_dict()
     out.update(
-        labels_noise_mm=labels_noise_mm, labels_noise_deg=labels_noise_deg, forgetting=forgetting, stride=stride,
+        labels_noise_mm=labels_noise_mm, labels_noise_deg=labels_noise_deg, forgetting=forgetting, label_rate_hz=label_rate_hz,
         evaluation="prequential: each online sample predicted before its update (out-of-sample)",
+        n_labelled=int(label_mask_at_rate(t_s, label_rate_hz).sum()),
         thesis={"in_sample_mean_error_mm": 8.28e-4, "note": "thesis section 3.3.3 reports an in-sample fit, not an accuracy"},
         data=str(data),
     )

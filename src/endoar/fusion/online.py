@@ -1,6 +1,8 @@
 """The thesis's FBG pose-model protocol (section 3.3.3), scored honestly: initial fit on the first N0 samples, then
 online over the rest, each sample predicted *before* the model sees its label (prequential, out-of-sample).
 
+Labels (camera / SLAM poses, thesis: every 50 ms) come slower than FBG samples (100-3000 Hz): the model is fitted
+and updated at the label rate and predicts, and is scored, at every FBG sample.
 `run_online(shifts_pm, target_from_tip, t_s, ...)` returns an `OnlineResult` with per-sample errors against the
 reference poses (in the twin: its ground truth; on a real bench: the EM sensor), timing of predict and update, and,
 when a time of change is given (a temperature step), the error before/after it and the time to recover.
@@ -21,7 +23,7 @@ from endoar.checks import check_shape
 from endoar.errors import ShapeError
 from endoar.fusion.elm import OnlineELM
 
-__all__ = ["OnlineResult", "run_online", "noisy_labels"]
+__all__ = ["OnlineResult", "run_online", "noisy_labels", "score_held_out", "label_mask_at_rate"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,6 +42,7 @@ class OnlineResult:
     n_init: int
     n_nodes: int
     n_online: int
+    n_updates: int
     n_invalid: int
     updated: bool
     in_sample_rmse_mm: float
@@ -101,19 +104,36 @@ def _change_scores(t_s: np.ndarray, err: np.ndarray, change_s: float, window_s: 
     }
 
 
+def label_mask_at_rate(t_s, label_rate_hz: float) -> np.ndarray:
+    """(N,) bool: the samples that carry a label when labels (camera / SLAM poses) come at `label_rate_hz`:
+    for each label time k / rate, the first sample at or after it. 0 = every sample is labelled."""
+    times = np.asarray(t_s, dtype=np.float64)
+    if label_rate_hz <= 0:
+        return np.ones(len(times), dtype=bool)
+    slots = np.floor((times - times[0]) * label_rate_hz + 1e-9).astype(np.int64)
+    mask = np.zeros(len(times), dtype=bool)
+    mask[np.unique(slots, return_index=True)[1]] = True
+    return mask
+
+
 def run_online(shifts_pm, target_from_tip, t_s, *, n_init: int = 450, n_nodes: int = 200, forgetting: float = 1.0,
-               update: bool = True, labels_from_tip=None, change_s: float | None = None, seed: int = 0,
-               model: OnlineELM | None = None) -> OnlineResult:
-    """Initial fit on the first `n_init` valid samples, then predict-then-update over the rest.
+               update: bool = True, labels_from_tip=None, label_mask=None, change_s: float | None = None, seed: int = 0,
+               model: OnlineELM | None = None) -> tuple[OnlineResult, OnlineELM]:
+    """Initial fit on the first `n_init` labelled samples, then, over the rest, every sample is predicted and
+    scored, and each labelled one then updates the model (predict-then-update).
 
     Args:
         shifts_pm: (N, n) FBG shifts, pm; rows with NaN (lost peaks) are skipped.
         target_from_tip: (N, 4, 4) reference poses to score against (mm).
         t_s: (N,) sample times, s.
         labels_from_tip: (N, 4, 4) the poses the model learns from (default: the reference; pass camera-like noisy ones).
+        label_mask: (N,) bool, which samples carry a label (see `label_mask_at_rate`); default all.
         update: False = the frozen-model ablation (no online updates).
         change_s: a time at which the map changes (e.g. a temperature step), for before/after/recovery scores.
         model: a configured (unfitted) model; default `OnlineELM(n, n_nodes, forgetting=..., seed=...)`.
+
+    Returns:
+        The scores and the model as it stands at the end (to score it frozen on unseen runs).
     """
     shifts = np.asarray(shifts_pm, dtype=np.float64)
     if shifts.ndim != 2:
@@ -123,11 +143,15 @@ def run_online(shifts_pm, target_from_tip, t_s, *, n_init: int = 450, n_nodes: i
     if len(truth) != len(shifts) or len(times) != len(shifts):
         raise ShapeError(f"shifts_pm, target_from_tip, t_s: expected the same N, got {len(shifts)}, {len(truth)}, {len(times)}")
     labels = truth if labels_from_tip is None else check_shape(labels_from_tip, "N 4 4", name="labels_from_tip")
+    labelled = np.ones(len(shifts), dtype=bool) if label_mask is None else np.asarray(label_mask, dtype=bool)
+    if labelled.shape != (len(shifts),):
+        raise ShapeError(f"label_mask: expected shape ({len(shifts)},), got {labelled.shape}")
     valid = np.all(np.isfinite(shifts), axis=1)
-    idx = np.flatnonzero(valid)
+    idx = np.flatnonzero(valid & labelled)
     if len(idx) <= n_init:
-        raise ShapeError(f"need more than --init {n_init} valid samples, got {len(idx)} of {len(shifts)}")
-    init, online = idx[:n_init], idx[n_init:]
+        raise ShapeError(f"need more than --init {n_init} labelled valid samples, got {len(idx)} of {len(shifts)}")
+    init = idx[:n_init]
+    online = np.flatnonzero(valid & (np.arange(len(shifts)) > init[-1]))
     elm = model if model is not None else OnlineELM(shifts.shape[1], n_nodes, forgetting=forgetting, seed=seed)
     elm.fit(shifts[init], labels[init])
     in_sample = elm.predict(shifts[init]).transforms()
@@ -142,7 +166,7 @@ def run_online(shifts_pm, target_from_tip, t_s, *, n_init: int = 450, n_nodes: i
         predicted[j] = pred.transforms()[0]
         std[j] = pred.position_std_mm[0]
         predict_s.append(t1 - t0)
-        if update:
+        if update and labelled[i]:
             t2 = time.perf_counter()
             elm.update(shifts[i], labels[i])
             update_s.append(time.perf_counter() - t2)
@@ -159,6 +183,7 @@ def run_online(shifts_pm, target_from_tip, t_s, *, n_init: int = 450, n_nodes: i
         n_init=int(n_init),
         n_nodes=int(n_nodes),
         n_online=int(len(online)),
+        n_updates=int(len(update_s)),
         n_invalid=int(np.sum(~valid)),
         updated=bool(update),
         in_sample_rmse_mm=in_sample_rmse,
@@ -168,5 +193,26 @@ def run_online(shifts_pm, target_from_tip, t_s, *, n_init: int = 450, n_nodes: i
         orientation_error_deg=ang,
         position_std_mm=std,
         change=change,
-    )
+    ), elm
 
+
+def score_held_out(model: OnlineELM, shifts_pm, target_from_tip) -> dict:
+    """A trained model, frozen, on an unseen run: position RMSE / MAE / max (mm), orientation RMSE (deg), and
+    per-axis position RMSE. Rows with a lost peak are skipped and counted."""
+    shifts = np.asarray(shifts_pm, dtype=np.float64)
+    truth = check_shape(target_from_tip, "N 4 4", name="target_from_tip")
+    valid = np.all(np.isfinite(shifts), axis=1)
+    if not valid.any():
+        raise ShapeError("shifts_pm: no sample with every peak present")
+    predicted = model.predict(shifts[valid]).transforms()
+    pos, ang = _errors(predicted, truth[valid])
+    axis = np.sqrt(np.mean((predicted[:, :3, 3] - truth[valid, :3, 3]) ** 2, axis=0))
+    return {
+        "position_rmse_mm": float(np.sqrt(np.mean(pos**2))),
+        "position_mae_mm": float(pos.mean()),
+        "position_max_mm": float(pos.max()),
+        "position_rmse_xyz_mm": axis.tolist(),
+        "orientation_rmse_deg": float(np.sqrt(np.mean(ang**2))),
+        "n": int(valid.sum()),
+        "n_invalid": int((~valid).sum()),
+    }

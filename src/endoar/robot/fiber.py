@@ -36,7 +36,7 @@ import numpy as np
 
 from endoar.robot.continuum import Arc, RobotGeometry
 
-__all__ = ["HelicalFiber", "StrainTransfer", "surface_stretch", "fiber_strain"]
+__all__ = ["HelicalFiber", "StrainTransfer", "surface_stretch", "fiber_strain", "surface_points"]
 
 
 @dataclass(frozen=True)
@@ -177,3 +177,20 @@ def fiber_strain(arc: Arc, fiber: HelicalFiber, *, reference_length_mm: float | 
     ca, sa = np.cos(alpha), np.sin(alpha)
     strain = np.sqrt((lam_a * ca) ** 2 + (gamma * ca + lam_c * sa) ** 2) - 1.0
     return strain if per_sample else strain.mean(axis=1)
+
+
+def surface_points(arc: Arc, s_mm, theta_rad, *, reference_length_mm: float, radius_mm: float) -> np.ndarray:
+    """Positions in the base frame of material surface points (s on the undeformed body, angle theta), mm.
+
+    The section at material position s sits at arc length s * L / L0 of the deformed backbone (uniform stretch).
+
+    Returns:
+        (..., 3) float64, mm, base frame.
+    """
+    from endoar.robot.continuum import backbone_from_arc
+
+    s = np.asarray(s_mm, dtype=np.float64)
+    theta = np.broadcast_to(np.asarray(theta_rad, dtype=np.float64), s.shape)
+    frames = backbone_from_arc(arc, (s * arc.length_mm / reference_length_mm).reshape(-1))
+    radial = np.cos(theta.reshape(-1))[:, None] * frames[:, :3, 0] + np.sin(theta.reshape(-1))[:, None] * frames[:, :3, 1]
+    return (frames[:, :3, 3] + radius_mm * radial).reshape(s.shape + (3,))
