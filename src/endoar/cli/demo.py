@@ -82,6 +82,9 @@ def demo(
         sections.append(("AR end to end", lambda: ar_section.build_ar(report, out, seed=seed)))
     except ImportError:
         logger.debug("AR section not available")
+    from endoar.report import robot_section  # chapter 3: soft robot, FBG fibre, online ELM
+
+    sections.append(("soft robot + FBG", lambda: robot_section.build_robot(report, out, seed=seed)))
     summary: dict = {}
     with Progress(transient=True, disable=as_json) as progress:
         task = progress.add_task("demo", total=len(sections))
