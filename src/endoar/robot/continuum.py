@@ -35,7 +35,6 @@ import numpy as np
 
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
-from endoar.geometry.transforms import make_transform
 
 __all__ = [
     "RobotGeometry",
@@ -129,7 +128,18 @@ def backbone_from_arc(arc: Arc, s_mm) -> np.ndarray:
     pos = np.stack([c * lateral, sn * lateral, axial], axis=-1)
     twist = arc.twist_rad * s / arc.length_mm
     rot = _rot_z(np.full_like(s, arc.bending_plane_rad)) @ _rot_y(theta) @ _rot_z(twist - arc.bending_plane_rad)
-    return make_transform(rot, pos)
+    out = np.zeros(s.shape + (4, 4))
+    out[:, :3, :3] = rot
+    out[:, :3, 3] = pos
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross's axis handling costs more than the product here)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def _rot_z(a) -> np.ndarray:
@@ -295,7 +305,7 @@ class SoftRobot:
             return arc
         gravity = np.zeros(3) if self.gravity_base is None else np.asarray(self.gravity_base, dtype=np.float64)
         gravity = gravity / max(np.linalg.norm(gravity), 1e-12) if np.any(gravity) else gravity
-        n = 24
+        n = 16
         s = (np.arange(n) + 0.5) / n * arc.length_mm  # segment midpoints
         seg_weight_n = (g.body_mass_g / n) * 1e-3 * GRAVITY_MM_S2 * 1e-3  # g -> kg, mm/s^2 -> m/s^2 (N)
         tip_weight_n = g.tip_mass_g * 1e-6 * GRAVITY_MM_S2
@@ -309,8 +319,8 @@ class SoftRobot:
             # moment at each midpoint from everything distal to it: segments j > i and the tip
             distal_sum = np.cumsum(mid[::-1], axis=0)[::-1] - mid  # sum_{j>i} p_j
             count = (n - 1 - np.arange(n))[:, None]
-            moment = np.cross(distal_sum - count * mid, seg_weight_n * gravity)
-            moment += np.cross(tip - mid, tip_weight_n * gravity + load)
+            moment = _cross(distal_sum - count * mid, np.broadcast_to(seg_weight_n * gravity, mid.shape))
+            moment += _cross(tip - mid, np.broadcast_to(tip_weight_n * gravity + load, mid.shape))
             # keep the bending part (local x/y), drop torsion; back to base axes
             rot = frames[:-1, :3, :3]
             local = np.einsum("nji,nj->ni", rot, moment)
