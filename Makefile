@@ -23,10 +23,12 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2
+	@# one BLAS thread per pytest worker: two workers on two cores, no oversubscription (the OS-ELM's small
+	@# matrix products slow down 10-25x when each worker also spawns a BLAS thread per core)
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2
 
 bench: $(STAMP)
-	$(PY) -m pip install --quiet --no-deps scikit-surgerycore scikit-surgerycalibration || echo "peers not installable; benchmarking without them"
+	$(PY) -m pip install --quiet --no-deps scikit-surgerycore scikit-surgerycalibration pyoselm || echo "peers not installable; benchmarking without them"
 	$(PY) bench/run_all.py --out out/bench
 
 demo: $(STAMP)

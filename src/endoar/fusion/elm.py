@@ -6,7 +6,7 @@ an initial block of samples, then updated sample by sample (OS-ELM, eqs. 3.9-3.1
 a forgetting factor w (FOS-ELM, eqs. 3.12-3.17), so that the map follows slow changes (temperature, creep) while
 visual SLAM supplies the targets.
 
-Corrections to the thesis's equations, as implemented here:
+Corrections to the thesis's equations (and one deliberate change, the ridge), as implemented here:
 
 - eq. 3.3 lacks the minus sign: an RBF node is `phi_i(x) = exp(-||x - a_i||^2 / b_i)`.
 - eq. 3.4 rewrites `a_i` and `lambda(j)` "as an inner product a_i lambda(j) + b_i": that is the sigmoid/additive
@@ -24,19 +24,21 @@ Corrections to the thesis's equations, as implemented here:
   (updates since it arrived) has weight w^a; the initial block, ridge term included, has weight w^k after k
   updates (so the ridge decays too: K_k = w^k (Phi0^T Phi0 + ridge I) + sum_j w^(k-j) h_j h_j^T).
 
-Design (each choice measured on `synthetic_fbg_dataset`, see bench/bench_elm.py):
+Design (each choice measured on `synthetic_fbg_dataset` with 450 initial samples; bench/bench_elm.py reruns it):
 
 - Inputs are normalised per grating with the mean/std of the initial block (std below 1e-3 pm -> 1).
 - Hidden features: n_nodes Gaussian RBFs, centres by k-means++ seeding on the normalised initial samples (seeded;
   when there are fewer samples than nodes, the pool is padded with jittered copies), widths
   b_i = (width_scale * mean distance from centre i to its `n_neighbours` nearest other centres)^2; then a constant
   column and the normalised inputs themselves (a linear part, `linear_terms=True`). The linear part carries the
-  dominant, nearly linear strain-curvature relation and makes the prediction, and its variance, extrapolate
-  smoothly outside the RBF support instead of collapsing to the mean.
+  dominant, nearly linear strain-curvature relation (held-out error 0.11 mm with it, 0.22 mm without) and makes the
+  prediction, and its variance, extrapolate smoothly outside the RBF support instead of collapsing to the mean.
+  Random subsets, farthest-point sampling and Lloyd-refined k-means centres were within 15 % of k-means++.
 - Outputs: position minus the initial mean (3) and the rotation vector of R_mean^T R (3), R_mean the chordal mean
   rotation of the initial block (`orientation="rotvec"`); or the first two columns of R (Zhou et al. 2019, 6-D,
-  re-orthonormalised by Gram-Schmidt, `orientation="6d"`). The quaternion output is unit and in the hemisphere of
-  the mean rotation's quaternion (sign-continuous).
+  re-orthonormalised by Gram-Schmidt, `orientation="6d"`): same position, orientation 0.12 deg (rotvec) vs
+  0.17 deg (6-D). The quaternion output is unit and in the hemisphere of the mean rotation's quaternion (taken
+  with w >= 0), so it is sign-continuous.
 - Wind-up (forgetting without excitation makes the unexcited eigenvalues of P grow as w^-k): trace-bounded
   forgetting. Before each rank-1 update the factor actually used is raised from w towards 1 just enough that
   trace(P_k) <= windup_factor * trace(P_fit) (a closed-form root of a quadratic; O(1) extra work, "constant-trace"
@@ -44,7 +46,13 @@ Design (each choice measured on `synthetic_fbg_dataset`, see bench/bench_elm.py)
   Every `check_every` updates (and after `fit`) the eigenvalues of P are checked: P is re-symmetrised and its
   eigenvalues are clamped into [lambda_max / max_condition, lambda_max], which also restores positive
   definiteness lost to rounding. The rank-1 step subtracts outer(u, u) with u = P h / sqrt(w + q), which keeps P
-  exactly (bitwise) symmetric; the chunk (Woodbury) step symmetrises explicitly.
+  exactly (bitwise) symmetric; the chunk (Woodbury) step symmetrises explicitly. Directional forgetting would avoid
+  wind-up without a bound but is not the w^age weighting of eqs. 3.15-3.16, which this keeps exactly until the
+  bound is reached.
+- Cost: a single update is O(F^2) numpy/BLAS work, F = n_features (218): ~0.28 ms including input validation.
+  Small BLAS-3 calls (chunk update, fit) suffer badly from thread oversubscription on small machines: run the
+  process with OPENBLAS_NUM_THREADS=1 (a chunk of 20 takes 0.65 ms single-threaded, 16 ms with two contended
+  threads on a loaded 2-core box).
 - Uncertainty: per output j a residual variance s_j^2, initialised from the leave-one-out residuals of the ridge
   fit and then exponentially weighted (memory `noise_memory` samples) from the a-priori residuals of the updates,
   each normalised by its own predictive factor; the predictive variance is s_j^2 (1 + phi^T P phi), which grows
@@ -127,6 +135,35 @@ def _kmeanspp(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarra
     return points[chosen].copy()
 
 
+def _rotvec_from_matrix(rot: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) rotations -> (M, 3) rotation vectors, rad; numpy log map, scipy for angles within 1e-3 of pi."""
+    flat = rot.reshape(-1, 9)
+    skew = 0.5 * (flat[:, [7, 2, 3]] - flat[:, [5, 6, 1]])  # vee((R - R^T) / 2) = sin(angle) axis
+    sin = np.sqrt(np.einsum("ij,ij->i", skew, skew))
+    cos = 0.5 * (flat[:, 0] + flat[:, 4] + flat[:, 8] - 1.0)
+    angle = np.arctan2(sin, cos)
+    factor = np.where(sin > 1e-12, angle / np.maximum(sin, 1e-300), 1.0)  # angle / sin(angle) -> 1 at 0
+    out = skew * factor[:, None]
+    near_pi = angle > np.pi - 1e-3  # the skew part vanishes there: let scipy take the symmetric part
+    if np.any(near_pi):
+        out[near_pi] = Rotation.from_matrix(rot[near_pi]).as_rotvec()
+    return out
+
+
+def _quat_xyzw_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """(M, 3) rotation vectors -> (M, 4) unit quaternions (x, y, z, w), w = cos(angle / 2)."""
+    angle = np.sqrt(np.einsum("ij,ij->i", rotvec, rotvec))
+    safe = np.where(angle > 1e-6, angle, 1.0)
+    half_sinc = np.where(angle > 1e-6, np.sin(0.5 * safe) / safe, 0.5 - angle**2 / 48.0)  # sin(a/2)/a
+    return np.concatenate([rotvec * half_sinc[:, None], np.cos(0.5 * angle)[:, None]], axis=1)
+
+
+def _quat_left_matrix(q: np.ndarray) -> np.ndarray:
+    """(4, 4) L(q) with q * p = L(q) p for xyzw quaternions (Hamilton product; R_q R_p as matrices)."""
+    x, y, z, w = q
+    return np.array([[w, -z, y, x], [z, w, -x, y], [-y, x, w, z], [-x, -y, -z, w]])
+
+
 def _gram_schmidt(six: np.ndarray) -> np.ndarray:
     """(M, 6) first two columns of R (c1, c2) -> (M, 3, 3) rotation matrices (Zhou et al. 2019)."""
     a, b = six[:, :3], six[:, 3:]
@@ -143,11 +180,14 @@ class OnlineELM:
         n_inputs: number of gratings (input dimension).
         n_nodes: number of RBF hidden nodes (thesis: 200).
         forgetting: w in (0, 1]; 1 = OS-ELM (all samples weigh the same), < 1 = FOS-ELM, memory ~ 1 / (1 - w).
-        ridge: Tikhonov term added to Phi^T Phi at the initial fit. 1e-3 is measured best on the smooth map
-            (bench: held-out error flat within 5 % over 1e-5..1e-2, worse at 1e-1 and below 1e-6, where P's
-            condition exceeds 1e12); the features are O(1) (RBFs in [0, 1], normalised inputs), so it is
-            relative to Phi^T Phi of a few hundred samples.
-        width_scale: multiplies the RBF widths derived from centre spacing.
+        ridge: Tikhonov term added to Phi^T Phi at the initial fit. 1e-4: on the synthetic robot map (450 samples)
+            the held-out error is 0.111 mm at 1e-4, 0.098 mm at 1e-5..1e-6 and 0.152 / 0.277 mm at 1e-3 / 1e-2,
+            while cond(P) is 7e7 at 1e-4 and 7e8..7e9 below it; 1e-4 keeps P two decades under `max_condition`
+            (room for the wind-up bound and for RLS rounding) for ~12 % of fit error, which the online updates
+            then reduce (0.08 mm after 2000 updates). The features are O(1) (RBFs in [0, 1], normalised inputs).
+        width_scale: multiplies the RBF widths derived from centre spacing. 3: held-out error 1.29 / 0.22 / 0.11 /
+            0.13 / 0.20 mm at 1 / 2 / 3 / 4 / 6 (the data lie on a 3-D manifold in the 17-D input space, so the
+            17-D spacing of the centres underestimates the useful width).
         seed: seeds the centre selection.
         max_condition: bound on cond(P), enforced at each health check by clamping its eigenvalues.
         n_neighbours: centres whose mean distance sets a node's width.
@@ -155,30 +195,35 @@ class OnlineELM:
         orientation: "rotvec" (rotation vector relative to the mean rotation) or "6d" (first two columns of R).
         windup_factor: trace(P) may grow to at most this multiple of its value after `fit`.
         noise_memory: effective number of recent samples in the residual-variance average.
-        check_every: updates between eigenvalue health checks of P.
+        check_every: updates between eigenvalue health checks of P (one 218 x 218 `eigh`, ~5 ms single-threaded).
     """
 
-    def __init__(self, n_inputs: int = 17, n_nodes: int = 200, *, forgetting: float = 1.0, ridge: float = 1e-3,
-                 width_scale: float = 1.0, seed: int = 0, max_condition: float = 1e10, n_neighbours: int = 5,
+    def __init__(self, n_inputs: int = 17, n_nodes: int = 200, *, forgetting: float = 1.0, ridge: float = 1e-4,
+                 width_scale: float = 3.0, seed: int = 0, max_condition: float = 1e10, n_neighbours: int = 5,
                  linear_terms: bool = True, orientation: str = "rotvec", windup_factor: float = 100.0,
                  noise_memory: float = 200.0, check_every: int = 1000):
-        def need(ok: bool, name: str, want: str, got) -> None:
-            if not ok:
+        def need(ok, name: str, want: str, got) -> None:
+            try:
+                good = bool(ok())
+            except (TypeError, ValueError):
+                good = False
+            if not good:
                 raise ELMError(f"{name}: expected {want}, got {got!r}")
 
-        need(isinstance(n_inputs, (int, np.integer)) and n_inputs >= 1, "n_inputs", "an int >= 1", n_inputs)
-        need(isinstance(n_nodes, (int, np.integer)) and n_nodes >= 1, "n_nodes", "an int >= 1", n_nodes)
-        need(0.0 < float(forgetting) <= 1.0, "forgetting", "a float in (0, 1]", forgetting)
-        need(float(ridge) > 0.0 and np.isfinite(ridge), "ridge", "a finite float > 0", ridge)
-        need(float(width_scale) > 0.0 and np.isfinite(width_scale), "width_scale", "a finite float > 0", width_scale)
-        need(float(max_condition) > 1.0, "max_condition", "a float > 1", max_condition)
-        need(isinstance(n_neighbours, (int, np.integer)) and n_neighbours >= 1, "n_neighbours", "an int >= 1",
-             n_neighbours)
-        need(orientation in ("rotvec", "6d"), "orientation", "'rotvec' or '6d'", orientation)
-        need(float(windup_factor) >= 1.0, "windup_factor", "a float >= 1", windup_factor)
-        need(float(noise_memory) >= 1.0, "noise_memory", "a float >= 1 (samples)", noise_memory)
-        need(isinstance(check_every, (int, np.integer)) and check_every >= 1, "check_every", "an int >= 1",
-             check_every)
+        def is_int(v, low: int) -> bool:
+            return isinstance(v, (int, np.integer)) and v >= low
+
+        need(lambda: is_int(n_inputs, 1), "n_inputs", "an int >= 1", n_inputs)
+        need(lambda: is_int(n_nodes, 1), "n_nodes", "an int >= 1", n_nodes)
+        need(lambda: 0.0 < float(forgetting) <= 1.0, "forgetting", "a float in (0, 1]", forgetting)
+        need(lambda: 0.0 < float(ridge) < np.inf, "ridge", "a finite float > 0", ridge)
+        need(lambda: 0.0 < float(width_scale) < np.inf, "width_scale", "a finite float > 0", width_scale)
+        need(lambda: float(max_condition) > 1.0, "max_condition", "a float > 1", max_condition)
+        need(lambda: is_int(n_neighbours, 1), "n_neighbours", "an int >= 1", n_neighbours)
+        need(lambda: orientation in ("rotvec", "6d"), "orientation", "'rotvec' or '6d'", orientation)
+        need(lambda: float(windup_factor) >= 1.0, "windup_factor", "a float >= 1", windup_factor)
+        need(lambda: float(noise_memory) >= 1.0, "noise_memory", "a float >= 1 (samples)", noise_memory)
+        need(lambda: is_int(check_every, 1), "check_every", "an int >= 1", check_every)
         self.n_inputs = int(n_inputs)
         self.n_nodes = int(n_nodes)
         self.forgetting = float(forgetting)
@@ -198,10 +243,15 @@ class OnlineELM:
     def _reset(self) -> None:
         self._beta = self._p = None
         self._in_mean = self._in_std = self._centres = self._centres_sq = self._inv_b = None
-        self._pos_mean = self._rot_mean = self._quat_mean = None
+        self._pos_mean = self._rot_mean = self._quat_mean = self._quat_left = None
         self._s2 = None
         self._max_trace = np.inf
         self.n_updates = 0
+
+    def __repr__(self) -> str:
+        return (f"OnlineELM(n_inputs={self.n_inputs}, n_nodes={self.n_nodes}, forgetting={self.forgetting}, "
+                f"ridge={self.ridge}, orientation={self.orientation!r}, fitted={self.fitted}, "
+                f"n_updates={self.n_updates})")
 
     # ------------------------------------------------------------------ properties
     @property
@@ -289,24 +339,29 @@ class OnlineELM:
         return self._encode(poses)
 
     def _check_poses(self, target_from_tip, name: str = "target_from_tip") -> tuple[np.ndarray, bool]:
-        arr = np.asarray(target_from_tip, dtype=np.float64)
-        single = arr.ndim == 2
-        poses = check_shape(arr[None] if single else arr, "M 4 4", name=name)
-        return check_transform(poses, name=name), single
+        poses = check_transform(target_from_tip, name=name)  # shape (..., 4, 4), finite, rigid
+        if poses.ndim not in (2, 3):
+            raise ShapeError(f"{name}: expected shape (4, 4) or (M, 4, 4), got {poses.shape}")
+        single = poses.ndim == 2
+        return (poses[None] if single else poses), single
 
     def _encode(self, poses: np.ndarray) -> np.ndarray:
         pos = poses[:, :3, 3] - self._pos_mean
         rot = poses[:, :3, :3]
         if self.orientation == "rotvec":
-            ori = Rotation.from_matrix(np.swapaxes(self._rot_mean, -1, -2) @ rot).as_rotvec()
+            ori = _rotvec_from_matrix(self._rot_mean.T @ rot)
         else:
             ori = np.concatenate([rot[:, :, 0], rot[:, :, 1]], axis=1)
         return np.concatenate([pos, ori], axis=1)
 
-    def _decode_rotation(self, ori: np.ndarray) -> Rotation:
+    def _decode_quat(self, ori: np.ndarray) -> np.ndarray:
+        """(M, 3 or 6) regressed orientation -> (M, 4) unit xyzw quaternions in the mean's hemisphere."""
         if self.orientation == "rotvec":
-            return Rotation.from_matrix(self._rot_mean) * Rotation.from_rotvec(ori)
-        return Rotation.from_matrix(_gram_schmidt(ori))
+            quat = _quat_xyzw_from_rotvec(ori) @ self._quat_left.T  # q_mean * q_rel, i.e. R = R_mean R_rel
+            quat /= np.sqrt(np.einsum("ij,ij->i", quat, quat))[:, None]
+        else:
+            quat = Rotation.from_matrix(_gram_schmidt(ori)).as_quat()
+        return np.where((quat @ self._quat_mean)[:, None] < 0.0, -quat, quat)
 
     # ------------------------------------------------------------------ fit
     def fit(self, shifts_pm, target_from_tip) -> "OnlineELM":
@@ -363,7 +418,9 @@ class OnlineELM:
         self._pos_mean = poses[:, :3, 3].mean(axis=0)
         mean_rot = Rotation.from_matrix(poses[:, :3, :3]).mean()
         self._rot_mean = mean_rot.as_matrix()
-        self._quat_mean = mean_rot.as_quat()
+        quat_mean = mean_rot.as_quat()
+        self._quat_mean = -quat_mean if quat_mean[3] < 0 else quat_mean  # w >= 0: outputs near the mean have w >= 0
+        self._quat_left = _quat_left_matrix(self._quat_mean)
         y = self._encode(poses)
 
         h = self._features(xn)
@@ -373,14 +430,15 @@ class OnlineELM:
         self._beta = scipy.linalg.cho_solve(chol, h.T @ y)
         p = scipy.linalg.cho_solve(chol, np.eye(len(gram)))
         self._p = 0.5 * (p + p.T)
-        self._health_check()
-        self._max_trace = self.windup_factor * float(np.trace(self._p))
 
         # residual variance from leave-one-out residuals e_i / (1 - h_ii), each normalised by its predictive
         # factor 1 + h_ii / (1 - h_ii) = 1 / (1 - h_ii): s^2 = mean(e^2 / (1 - h_ii))
-        lev = np.clip(np.einsum("ij,jk,ik->i", h, self._p, h), 0.0, 1.0 - 1e-9)
+        lev = np.clip(np.einsum("ij,ij->i", h @ self._p, h), 0.0, 1.0 - 1e-9)
         resid = y - h @ self._beta
         self._s2 = np.mean(resid**2 / (1.0 - lev)[:, None], axis=0)
+
+        self._health_check()
+        self._max_trace = self.windup_factor * float(np.trace(self._p))
         logger.debug("ELM fit: %d samples, %d features, LOO position RMS %.3f mm", n, self.n_features,
                      float(np.sqrt(self._s2[:3].sum())))
         return self
@@ -395,7 +453,8 @@ class OnlineELM:
 
         A chunk gives the same beta and P as M single updates (Woodbury identity, one M x M Cholesky solve);
         with w < 1 the sample j of a chunk gets weight w^(M-1-j). When the wind-up bound would be crossed the
-        chunk is applied sample by sample, where the bound acts exactly.
+        chunk is applied sample by sample, where the bound acts exactly. The residual-variance average of a chunk
+        uses its residuals against the weights before the chunk (single updates: each against the previous one).
 
         Raises:
             ELMError: not fitted.
@@ -453,13 +512,13 @@ class OnlineELM:
             s[np.diag_indices(m)] += w ** (-(m - 1 - np.arange(m)))  # W^-1, W = diag(w^(M-1-j))
         else:
             s[np.diag_indices(m)] += 1.0
-        q_prior = np.einsum("ij,ji->i", h, self._p @ h.T)  # h^T P h before the chunk, for the noise average
+        q_prior = np.einsum("ij,ji->i", h, php) * (w**m)  # h^T P h before the chunk, for the noise average
         try:
             chol = scipy.linalg.cho_factor(s, lower=True)
         except np.linalg.LinAlgError:
             chol = None
         if chol is not None:
-            gain_t = scipy.linalg.cho_solve(chol, php.T)  # (M, F) = S^-1 H P'
+            gain_t = scipy.linalg.cho_solve(chol, np.ascontiguousarray(php.T))  # (M, F) = S^-1 H P'
             p_new = p_prior - php @ gain_t
             p_new = 0.5 * (p_new + p_new.T)
         if chol is None or (w < 1.0 and np.trace(p_new) > self._max_trace):
@@ -517,8 +576,7 @@ class OnlineELM:
         q = np.einsum("ij,ij->i", h @ self._p, h)
         var = self._s2[None, :] * (1.0 + np.maximum(q, 0.0))[:, None]
         pos = out[:, :3] + self._pos_mean
-        quat = self._decode_rotation(out[:, 3:]).as_quat()
-        quat = np.where((quat @ self._quat_mean)[:, None] < 0.0, -quat, quat)
+        quat = self._decode_quat(out[:, 3:])
         ori_var = var[:, 3:].sum(axis=1) * (1.0 if self.orientation == "rotvec" else 0.75)
         return PosePrediction(position_mm=pos, quat_xyzw=quat, position_std_mm=np.sqrt(var[:, :3].sum(axis=1)),
                               orientation_std_deg=np.degrees(np.sqrt(ori_var)))
@@ -546,7 +604,7 @@ class OnlineELM:
             version = int(state["version"])
             if version != _STATE_VERSION:
                 raise ELMError(f"state: expected version {_STATE_VERSION}, got {version}")
-            cfg = {k: state[k].item() for k in cls._CONFIG}
+            cfg = {k: np.asarray(state[k]).item() for k in cls._CONFIG}
             elm = cls(**cfg)
             elm.n_updates = int(state["n_updates"])
             elm._max_trace = float(state["max_trace"])
@@ -557,6 +615,7 @@ class OnlineELM:
             raise ELMError(f"state: missing key {exc.args[0]!r}") from None
         if elm.fitted:
             elm._centres_sq = np.sum(elm._centres**2, axis=1)
+            elm._quat_left = _quat_left_matrix(elm._quat_mean)
             expect = {"beta": (elm.n_features, elm.n_outputs), "p": (elm.n_features, elm.n_features),
                       "centres": (elm.n_nodes, elm.n_inputs)}
             for key, shape in expect.items():
