@@ -194,9 +194,11 @@ class RobotTwin:
     tip_from_camera: np.ndarray = field(default_factory=lambda: DEFAULT_TIP_FROM_CAMERA.copy())
     t0_ns: int = 1_000 * _NS
 
-    def temperature_at(self, scenario: str, t_s: float, duration_s: float) -> float:
-        """Body temperature change from the reference, K."""
-        step = 2.0 if (scenario == "temperature" and t_s >= duration_s / 2) else 0.0
+    def temperature_at(self, scenario: str, t_s: float, duration_s: float, step_k: float | None = None) -> float:
+        """Body temperature change from the reference, K: a `step_k` step at mid-run (default 2 K in the
+        `temperature` scenario, none otherwise) plus the slow drift."""
+        step_k = (2.0 if scenario == "temperature" else 0.0) if step_k is None else step_k
+        step = step_k if t_s >= duration_s / 2 else 0.0
         return step + self.temperature_drift_k_per_s * t_s
 
     def _glass_strain(self, state: RobotState, temperature_k: float) -> tuple[np.ndarray, np.ndarray]:
@@ -208,15 +210,19 @@ class RobotTwin:
         glass = self.transfer(silicone).mean(axis=1)
         return silicone.mean(axis=1), glass
 
-    def stream(self, scenario: str = "random", duration_s: float = 60.0, *,
-               max_pressure_kpa: float = 40.0) -> Iterator["RobotSample | CameraTruth"]:
+    def stream(self, scenario: str = "random", duration_s: float = 60.0, *, max_pressure_kpa: float = 40.0,
+               motion: str | None = None, temperature_step_k: float | None = None) -> Iterator["RobotSample | CameraTruth"]:
         """Yield every FBG sample (`RobotSample`) and every tip-camera frame time (`CameraTruth`), in time order.
 
         Camera poses between two FBG samples are interpolated (SLERP + linear) between their true tip poses.
+
+        Args:
+            motion: the pressure path ("sweep" / "random"), default the scenario's own.
+            temperature_step_k: a body-temperature step at mid-run, K (default: 2 K for `temperature`, else none).
         """
         if not duration_s > 0:
             raise ValueError(f"duration_s: expected > 0, got {duration_s}")
-        pressures_at = pressure_trajectory(scenario, duration_s, seed=self.seed, max_pressure_kpa=max_pressure_kpa)
+        pressures_at = pressure_trajectory(motion or scenario, duration_s, seed=self.seed, max_pressure_kpa=max_pressure_kpa)
         interrogator = SimulatedInterrogator(rate_hz=self.fbg_rate_hz, noise_pm=self.noise_pm, seed=self.seed + 7919)
         self.robot.reset()
         cam_t_ns, cam_t_s = self.camera_times(duration_s)
@@ -225,7 +231,7 @@ class RobotTwin:
         for k in range(self.n_samples(duration_s)):
             t_s = k / self.fbg_rate_hz
             state = self.robot.state(pressures_at(t_s), t_s)
-            temperature = self.temperature_at(scenario, t_s, duration_s)
+            temperature = self.temperature_at(scenario, t_s, duration_s, temperature_step_k)
             silicone, glass = self._glass_strain(state, temperature)
             # the bare grating's thermal shift comes from the interrogator's Bragg physics
             fbg = interrogator.read(glass, temperature, self.t0_ns + round(t_s * _NS))
@@ -252,9 +258,10 @@ class RobotTwin:
         return self.t0_ns + np.round(t_s * _NS).astype(np.int64), t_s
 
     def run(self, scenario: str = "random", duration_s: float = 60.0, *, max_pressure_kpa: float = 40.0,
-            progress: bool = False) -> RobotRun:
-        """Run a scenario to arrays (see `RobotRun`)."""
-        events = self.stream(scenario, duration_s, max_pressure_kpa=max_pressure_kpa)
+            progress: bool = False, motion: str | None = None, temperature_step_k: float | None = None) -> RobotRun:
+        """Run a scenario to arrays (see `RobotRun`; `motion`, `temperature_step_k` as in `stream`)."""
+        events = self.stream(scenario, duration_s, max_pressure_kpa=max_pressure_kpa, motion=motion,
+                             temperature_step_k=temperature_step_k)
         if progress:
             from tqdm import tqdm
 
