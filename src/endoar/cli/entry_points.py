@@ -81,6 +81,12 @@ def _register_subapps() -> None:
         app.add_typer(fusion.app, name="fusion")
     except ImportError as exc:  # pragma: no cover - only while a layer is missing
         logger.debug("robot / fusion commands unavailable: %s", exc)
+    try:  # monocular visual odometry (the camera pose source of chapter 3)
+        from endoar.cli import slam
+
+        app.add_typer(slam.app, name="slam")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("slam commands unavailable: %s", exc)
     try:  # the browser UI (its FastAPI / uvicorn imports stay inside the command)
         from endoar.cli import serve
 
