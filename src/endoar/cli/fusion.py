@@ -89,3 +89,85 @@ def elm(
         data=str(data),
     )
     emit(out, as_json, title="FBG pose model (ELM)")
+
+
+def _check_run_args(scenario: str, duration_s: float) -> None:
+    import math
+
+    from endoar.experiments.visual_strain import FUSION_SCENARIOS
+
+    if scenario not in FUSION_SCENARIOS:
+        raise UserError(f"--scenario: expected one of {', '.join(FUSION_SCENARIOS)}, got {scenario!r}")
+    if not (math.isfinite(duration_s) and 26.0 <= duration_s <= 3600.0):
+        raise UserError(f"--duration: expected 26-3600 s (the VO and the ELM initialise over the first ~20 s), got {duration_s}")
+
+
+@app.command("run")
+def run(
+    scenario: str = typer.Option("normal", "--scenario", help="normal | obstacle | occlusion | darkness | glare | temperature | base-motion."),
+    duration_s: float = typer.Option(200.0, "--duration", help="Run length, s (the thesis's runs: ~200 s)."),
+    seed: int = typer.Option(0, "--seed", help="Scene, disturbance, robot-path and noise seed."),
+    out: Path = typer.Option(None, "--out", help="Folder for plots (error vs time, 3-D paths) and result.json."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
+) -> None:
+    """The thesis's fusion experiment on the twin: spiral path, tip-camera VO, ELM trained online by the VO, the
+    eq. 3.18 gate and an SE(3) Kalman filter; every source scored against the truth after its Sim(3).
+
+    JSON keys: slam, fbg, fusion, filter ({rmse_mm, mae_mm, max_mm, availability, ...}), alignment ("sim3"),
+    duration_s, rates ({fusion_hz, vo_fps, elm_update_ms, ...}), thesis, plus phases (scores inside each
+    disturbance interval), init_s, fusion_source_counts, vo_resets, elm_updates, vo_state_counts.
+    """
+    import json
+
+    from endoar.cli.common import to_jsonable
+    from endoar.experiments.visual_strain import run_fusion_experiment
+    from endoar.report.fusion_section import error_figure, paths_figure, run_json
+
+    _check_run_args(scenario, duration_s)
+    result = run_fusion_experiment(scenario, duration_s, seed=seed, progress=not as_json)
+    body = run_json(result, duration_s)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        for fig, name in ((error_figure(result), "error_vs_time.png"), (paths_figure(result), "paths_3d.png")):
+            fig.savefig(out / name, dpi=110, bbox_inches="tight")
+        (out / "result.json").write_text(json.dumps(to_jsonable(body), indent=2))
+        body["out"] = str(out)
+    emit(body, as_json, title=f"visual-strain fusion: {scenario}")
+
+
+@app.command("stitch")
+def stitch(
+    scenario: str = typer.Option("normal", "--scenario", help="As `fusion run`."),
+    poses: str = typer.Option("fusion", "--poses", help="slam | fusion | truth: whose poses place the frames."),
+    out: Path = typer.Option(..., "--out", help="Folder for mosaic.png, mosaic_truth.png and result.json."),
+    duration_s: float = typer.Option(60.0, "--duration", help="Run length, s."),
+    seed: int = typer.Option(0, "--seed", help="As `fusion run`."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
+) -> None:
+    """6-D image stitching (thesis Figs. 3.6c, 3.9): the frames projected onto the table plane by the chosen poses
+    (as estimated, in the robot's base frame: no alignment to the truth), blended into one mosaic, scored against
+    the mosaic from the true poses.
+
+    JSON keys: mosaic (path), coverage (fraction of the mosaic seen), landmark_error_px (mean displacement of plane
+    landmarks placed by these poses, exact from the geometry), ssim_vs_truth, plus mm_per_px, poses, scenario.
+    """
+    import json
+
+    import cv2
+
+    from endoar.cli.common import to_jsonable
+    from endoar.experiments.visual_strain import run_fusion_experiment
+    from endoar.report.fusion_section import MosaicHook
+
+    _check_run_args(scenario, duration_s)
+    if poses not in ("slam", "fusion", "truth", "fbg", "filter"):
+        raise UserError(f"--poses: expected slam, fusion or truth, got {poses!r}")
+    hook = MosaicHook(("truth",) if poses == "truth" else ("truth", poses))
+    run_fusion_experiment(scenario, duration_s, seed=seed, frame_hook=hook, progress=not as_json)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "mosaic.png"
+    cv2.imwrite(str(path), cv2.cvtColor(hook.mosaics[poses].image(), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out / "mosaic_truth.png"), cv2.cvtColor(hook.mosaics["truth"].image(), cv2.COLOR_RGB2BGR))
+    body = {"mosaic": str(path), **hook.score(poses), "poses": poses, "scenario": scenario, "duration_s": duration_s}
+    (out / "result.json").write_text(json.dumps(to_jsonable(body), indent=2))
+    emit(body, as_json, title=f"6-D stitching ({poses} poses)")

@@ -61,8 +61,11 @@ def sim3_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
     aligned = est[ok] @ reg.fixed_from_moving[:3, :3].T + reg.fixed_from_moving[:3, 3]
     err = np.linalg.norm(aligned - ref[ok], axis=1)
     axis = np.abs(aligned - ref[ok])
+    per_row = np.full(len(est), np.nan)
+    per_row[ok] = err
     return {**out, "rmse_mm": float(np.sqrt(np.mean(err**2))), "mae_mm": float(err.mean()), "max_mm": float(err.max()),
-            "mae_xyz_mm": axis.mean(axis=0).tolist(), "scale": float(reg.scale), "errors_mm": err}
+            "mae_xyz_mm": axis.mean(axis=0).tolist(), "scale": float(reg.scale), "errors_mm": per_row,
+            "sim3": reg.fixed_from_moving}
 
 
 @dataclass
@@ -81,3 +84,254 @@ class FusionRun:
     elm_updates: int
     fusion_sources: dict = field(default_factory=dict)
     fused_fbg_rate: np.ndarray | None = None  # (N, 4, 4) the fused stream at the FBG rate
+    errors: dict = field(default_factory=dict)  # name -> (M,) error after that source's Sim(3), mm (NaN: none / init)
+    alignments: dict = field(default_factory=dict)  # name -> (4, 4) the Sim(3) (truth from estimate), scoring only
+    window_start: int = 0  # first scored frame (the ELM fitted)
+
+    def phase_scores(self) -> dict:
+        """MAE / max / RMSE per source inside each disturbance kind's intervals (after the whole-run Sim(3))."""
+        out: dict = {}
+        for kind in sorted({k for _, _, k in self.intervals}):
+            inside = np.zeros(len(self.t_s), dtype=bool)
+            for a, b, kk in self.intervals:
+                if kk == kind:
+                    inside |= (self.t_s >= a) & (self.t_s < b)
+            inside[: self.window_start] = False
+            if not inside.any():
+                continue
+            out[kind] = {}
+            for name, err in self.errors.items():
+                e = err[inside]
+                e = e[np.isfinite(e)]
+                out[kind][name] = ({"mae_mm": float(e.mean()), "max_mm": float(e.max()), "rmse_mm": float(np.sqrt(np.mean(e**2))),
+                                    "n": int(e.size)} if e.size else {"n": 0})
+        return out
+
+
+def _interp_rows(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation of (N, n) rows at query times (NaN stays NaN where a neighbour is NaN)."""
+    idx = np.clip(np.searchsorted(t, t_query), 1, len(t) - 1)
+    t0, t1 = t[idx - 1], t[idx]
+    w = np.clip((t_query - t0) / np.maximum(t1 - t0, 1e-12), 0.0, 1.0)[:, None]
+    return (1 - w) * values[idx - 1] + w * values[idx]
+
+
+def _apply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """A similarity (4, 4 with s R in its block) applied to a camera pose: the rotation loses the scale."""
+    scale = np.cbrt(np.linalg.det(sim3[:3, :3]))
+    out = np.eye(4)
+    out[:3, :3] = (sim3[:3, :3] / scale) @ world_from_camera[:3, :3]
+    out[:3, 3] = sim3[:3, :3] @ world_from_camera[:3, 3] + sim3[:3, 3]
+    return out
+
+
+def _vo_covariance(reproj_px: float, inliers: int) -> np.ndarray:
+    """Measurement covariance of an anchored VO pose (rotation rad, position mm): grows with e_s, falls with
+    the number of inliers (modelled, not fitted to the truth)."""
+    quality = max(float(reproj_px), 0.3) / 0.5 * np.sqrt(60.0 / max(int(inliers), 10))
+    sigma_p, sigma_r = 0.25 * quality, np.radians(0.25) * quality
+    return np.diag([sigma_r**2] * 3 + [sigma_p**2] * 3)
+
+
+def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.ndarray:
+    sp = max(float(position_std_mm), 0.15) / np.sqrt(3)
+    sr = np.radians(max(float(orientation_std_deg), 0.1)) / np.sqrt(3)
+    return np.diag([sr**2] * 3 + [sp**2] * 3)
+
+
+def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
+                          n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 30,
+                          frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
+    """Run one visual-strain fusion experiment on the twin (see the module docstring).
+
+    Args:
+        scenario: one of FUSION_SCENARIOS.
+        duration_s: run length, s (the thesis: ~200 s; 450 VO poses = 15 s of initialisation first).
+        n_init: VO poses of the ELM's initial fit (thesis 450).
+        update_gate_px: the ELM learns from a VO pose only when e_s <= this and tracking is OK (thesis 1.4 px).
+        anchor_frames: tracked VO frames of a later segment (after a VO reset) used to fit its Sim(3) to the fused
+            path before its poses are used. The first segment is anchored on its first `n_init` tracked frames
+            (against the kinematic path), and those frames are the ELM's initial fit.
+        frame_hook: called with (frame, poses dict of camera poses by source) per camera frame (mosaics).
+    """
+    from endoar.robot.continuum import SoftRobot
+    from endoar.slam.vo import TrackingState, VisualOdometry
+    from endoar.twin.soft_robot import RobotTwin
+    from endoar.twin.tabletop import TabletopScene, disturbance_schedule, tabletop_camera
+
+    if scenario not in FUSION_SCENARIOS:
+        raise ValueError(f"scenario: expected one of {', '.join(FUSION_SCENARIOS)}, got {scenario!r}")
+    if not duration_s > (n_init + anchor_frames) / 30.0 + 5.0:
+        raise ValueError(f"duration_s: expected more than {(n_init + anchor_frames) / 30.0 + 5.0:.0f} s "
+                         f"(the VO and ELM initialisation), got {duration_s}")
+    t_wall = time.perf_counter()
+    twin = RobotTwin(seed=seed, camera_rate_hz=30.0)
+    run = twin.run("sweep", duration_s, motion="sweep", temperature_step_k=2.0 if scenario == "temperature" else 0.0,
+                   progress=progress)
+    tip_from_camera = twin.tip_from_camera
+    camera_from_tip = invert_transform(tip_from_camera)
+    # what the controller knows: the ideal constant-curvature model from the commanded pressures
+    kinematic = SoftRobot()
+    frame_t_s = (run.camera_t_ns - run.t_ns[0]) * 1e-9
+    pressures_at_frames = _interp_rows(frame_t_s, run.t_s, run.pressures_kpa)
+    shifts_at_frames = _interp_rows(frame_t_s, run.t_s, run.shifts_pm)
+
+    schedule = disturbance_schedule(scenario, duration_s, seed)
+    camera = tabletop_camera()
+    scene = TabletopScene(seed=seed, camera=camera)
+    vo = VisualOdometry(camera)
+    gate = ThesisGate(lower_px=update_gate_px)
+    filt = PoseFilter()
+    elm = OnlineELM(run.shifts_pm.shape[1], 200, seed=seed)
+    m = len(run.camera_t_ns)
+    nan_pose = np.full((4, 4), np.nan)
+    sources = {k: np.full((m, 4, 4), np.nan) for k in ("slam", "fbg", "fusion", "filter")}
+    truth = np.full((m, 4, 4), np.nan)
+    states = np.empty(m, dtype=object)
+    reproj = np.full(m, np.nan)
+    fused_source = np.empty(m, dtype=object)
+    anchors: dict[int, np.ndarray] = {}
+    pending: dict[int, list] = {}  # segment -> [(vo pose, reference camera position, shifts, trusted)]
+    last_slam = nan_pose
+    elm_updates = 0
+    vo_seconds = render_seconds = fusion_seconds = 0.0
+    update_s: list[float] = []
+    n = len(run.t_ns)
+    fused_stream = np.full((n, 4, 4), np.nan)  # the causal fused output at the FBG rate
+    stream_source = np.empty(n, dtype=object)
+    stream_std = np.full(n, np.nan)
+    j_next = 0
+    last_camera: tuple | None = None  # (camera pose, ELM pose at its time, e_s) of the latest usable frame
+    frames = range(m)
+    if progress:
+        from tqdm import tqdm
+
+        frames = tqdm(frames, desc=f"fusion {scenario}", unit="frame")
+    for k in frames:
+        t_s = float(frame_t_s[k])
+        # --- the FBG-rate stream up to this frame: ELM pose every sample, the last camera pose carried forward by
+        #     the ELM's own motion since that frame, the gate, and the filter (confidence from its covariance)
+        tf0 = time.perf_counter()
+        while j_next < n and run.t_s[j_next] < t_s - 1e-9:
+            j = j_next
+            j_next += 1
+            t_ns_j = int(run.t_ns[j])
+            stream_source[j] = "none"
+            if not elm.fitted or not np.all(np.isfinite(run.shifts_pm[j])):
+                continue
+            pred = elm.predict(run.shifts_pm[j])
+            z_w = pred.transforms()[0] @ tip_from_camera
+            z_c, e_prev = None, np.inf
+            if last_camera is not None:
+                cam_pose, w_at_frame, e_prev = last_camera
+                z_c = z_w @ invert_transform(w_at_frame) @ cam_pose
+            fused_j = gate(t_ns_j, z_c, e_prev, z_w, float(pred.position_std_mm[0]))
+            filt.update(t_ns_j, z_w, _elm_covariance(pred.position_std_mm[0], pred.orientation_std_deg[0]))
+            out_j = filt.output()
+            fused_stream[j] = fused_j.world_from_tip
+            stream_source[j] = fused_j.source
+            stream_std[j] = out_j.position_std_mm if out_j is not None else np.nan
+        fusion_seconds += time.perf_counter() - tf0
+        t0 = time.perf_counter()
+        frame = scene.render(run.world_from_camera[k], t_s, schedule(t_s), frame_index=k)
+        t1 = time.perf_counter()
+        vf = vo.process(frame.grey, t_s)
+        t2 = time.perf_counter()
+        render_seconds += t1 - t0
+        vo_seconds += t2 - t1
+        truth[k] = frame.world_from_camera
+        states[k] = vf.state.value
+        reproj[k] = vf.reproj_rms_px
+        kin_camera = kinematic.state(pressures_at_frames[k]).base_from_tip @ tip_from_camera
+        # --- anchor the VO segment into the robot's base frame (kinematics for the first, fusion afterwards)
+        camera_pose = None
+        shifts = shifts_at_frames[k]
+        fbg_ok = bool(np.all(np.isfinite(shifts)))
+        ok_frame = vf.state is TrackingState.OK and vf.reproj_rms_px <= update_gate_px
+        if vf.tracked and vf.segment >= 0:
+            if vf.segment in anchors:
+                camera_pose = _apply_sim3(anchors[vf.segment], vf.world_from_camera)
+            else:
+                first = not anchors
+                ref = kin_camera if first else (sources["fusion"][k - 1] if k else nan_pose)
+                if np.all(np.isfinite(ref)):
+                    pending.setdefault(vf.segment, []).append(
+                        (vf.world_from_camera.copy(), ref[:3, 3].copy(), shifts.copy(), ok_frame and fbg_ok))
+                need = n_init if first else anchor_frames
+                if len(pending.get(vf.segment, [])) >= need:
+                    rows = pending.pop(vf.segment)
+                    vo_pts = np.array([r[0][:3, 3] for r in rows])
+                    ref_pts = np.array([r[1] for r in rows])
+                    try:
+                        anchors[vf.segment] = register_points(ref_pts, vo_pts, allow_scale=True).fixed_from_moving
+                    except Exception as exc:  # degenerate motion: wait for more
+                        logger.debug("anchor of segment %d failed: %s", vf.segment, exc)
+                    else:
+                        camera_pose = _apply_sim3(anchors[vf.segment], vf.world_from_camera)
+                        if first:  # the ELM's initial fit: the same VO poses, now in the base frame, in mm
+                            use = [r for r in rows if r[3]]
+                            if len(use) >= 10:
+                                labels = np.stack([_apply_sim3(anchors[vf.segment], r[0]) @ camera_from_tip for r in use])
+                                elm.fit(np.stack([r[2] for r in use]), labels)
+        trusted = camera_pose is not None and ok_frame
+        # --- the FBG model: gated online updates after the initial fit
+        if trusted and fbg_ok and elm.fitted:
+            label = camera_pose @ camera_from_tip
+            tu = time.perf_counter()
+            elm.update(shifts, label)
+            update_s.append(time.perf_counter() - tu)
+            elm_updates += 1
+        fbg_pose, fbg_std, fbg_ori = None, float("nan"), float("nan")
+        if elm.fitted and fbg_ok:
+            pred = elm.predict(shifts)
+            fbg_pose = pred.transforms()[0] @ tip_from_camera
+            fbg_std, fbg_ori = float(pred.position_std_mm[0]), float(pred.orientation_std_deg[0])
+        # --- sources at this frame
+        if camera_pose is not None:
+            last_slam = camera_pose
+        sources["slam"][k] = last_slam if camera_pose is None else camera_pose  # held when lost, as the thesis
+        if fbg_pose is not None:
+            sources["fbg"][k] = fbg_pose
+        e_s = vf.reproj_rms_px if camera_pose is not None else np.inf
+        fused = gate(int(run.camera_t_ns[k]), camera_pose, e_s, fbg_pose, fbg_std)
+        sources["fusion"][k] = fused.world_from_tip
+        fused_source[k] = fused.source
+        t_ns = int(run.camera_t_ns[k])
+        if camera_pose is not None and vf.state is TrackingState.OK:
+            filt.update(t_ns, camera_pose, _vo_covariance(vf.reproj_rms_px, vf.n_inliers))
+        if camera_pose is not None and fbg_pose is not None and vf.state is TrackingState.OK:
+            last_camera = (camera_pose, fbg_pose, float(vf.reproj_rms_px))
+        elif not vf.tracked:
+            last_camera = None  # lost: the gate takes the FBG pose until the camera is back
+        out = filt.predict(t_ns)
+        if out is not None and elm.fitted:
+            sources["filter"][k] = out.world_from_tip
+        if frame_hook is not None:
+            frame_hook(frame, {name: sources[name][k] for name in sources} | {"truth": truth[k]})
+    scene.close()
+    # --- scores after the initialisation (the ELM fitted), every source after its own Sim(3)
+    ready = np.all(np.isfinite(sources["fbg"].reshape(m, -1)), axis=1)
+    start = int(np.argmax(ready)) if ready.any() else m
+    window = np.arange(start, m)
+    scores, errors, alignments = {}, {}, {}
+    for name, poses in sources.items():
+        s = sim3_errors(poses[window, :3, 3], truth[window, :3, 3])
+        errors[name] = np.full(m, np.nan)
+        errors[name][window] = s.pop("errors_mm", np.full(len(window), np.nan))
+        alignments[name] = s.pop("sim3", None)
+        scores[name] = s
+    counts = {str(v): int(np.sum(fused_source[window] == v)) for v in ("camera", "blend", "fbg", "none")}
+    streamed = np.flatnonzero(stream_source[:j_next] != None)  # noqa: E711 - object array
+    rates = {
+        "fusion_hz": float(len(streamed) / fusion_seconds) if fusion_seconds else float("nan"),
+        "fusion_output_hz": float(run.fbg_rate_hz),
+        "vo_fps": float(m / vo_seconds) if vo_seconds else float("nan"),
+        "render_fps": float(m / render_seconds) if render_seconds else float("nan"),
+        "elm_update_ms": float(np.median(update_s) * 1e3) if update_s else float("nan"),
+    }
+    return FusionRun(scenario, frame_t_s, truth, sources, scores | {"init_s": float(frame_t_s[min(start, m - 1)]),
+                     "fusion_source_counts": counts, "wall_s": time.perf_counter() - t_wall,
+                     "vo_resets": int(vo.result().n_resets)},
+                     list(schedule.intervals), states, reproj, rates, elm_updates,
+                     fusion_sources=counts, fused_fbg_rate=fused_stream, errors=errors, alignments=alignments,
+                     window_start=start)

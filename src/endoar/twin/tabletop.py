@@ -75,6 +75,7 @@ from endoar.checks import check_shape
 from endoar.errors import DataError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform, interpolate_transforms, invert_transform, make_transform
+from endoar.render.shading import _powi
 
 __all__ = [
     "SCENARIOS",
@@ -1399,17 +1400,6 @@ _SKIN_WAVES = tuple(
 )
 
 
-def _powi(x, n: int):
-    """x ** n for a non-negative integer n by repeated squaring."""
-    result = None
-    base = x
-    while n > 0:
-        if n & 1:
-            result = base.copy() if result is None else result * base
-        n >>= 1
-        if n:
-            base = base * base
-    return np.ones_like(x) if result is None else result
 
 
 # ------------------------------------------------------------------------------------------ sequence
