@@ -64,3 +64,16 @@ def test_bad_input_exits_2(tmp_path, recording):
     assert run("fusion", "elm", "--data", str(tmp_path / "missing.mcap")).returncode == 2
     assert run("fusion", "elm", "--data", str(out), "--init", "5000").returncode == 2
     assert run("fusion", "elm", "--data", str(out), "--forgetting", "1.5").returncode == 2
+
+
+def test_robot_sim_with_tip_camera_video(tmp_path):
+    from endoar.pipeline.record import read_video
+
+    out = tmp_path / "video.mcap"
+    proc = run("robot", "sim", "--scenario", "sweep", "--duration", "1", "--video", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    frames = read_video(out)
+    cams = read_tracking(out, "/camera_truth")
+    assert len(frames) == len(cams) == 31 and frames[0].image.shape == (256, 256, 3)
+    assert [f.t_ns for f in frames] == [c.t_ns for c in cams]  # the frames are stamped on the FBG's clock
+    assert frames[5].image.std() > 10  # a textured tabletop, not a blank image

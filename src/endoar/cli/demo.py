@@ -85,6 +85,10 @@ def demo(
     from endoar.report import robot_section  # chapter 3: soft robot, FBG fibre, online ELM
 
     sections.append(("soft robot + FBG", lambda: robot_section.build_robot(report, out, seed=seed)))
+    from endoar.report import fusion_section  # chapter 3: VO + FBG fusion on the tabletop twin, mosaics
+
+    sections.append(("visual-strain fusion", lambda: fusion_section.build_fusion(report, out, seed=seed, duration_s=70.0,
+                                                                                 scenarios=("obstacle",))))
     summary: dict = {}
     with Progress(transient=True, disable=as_json) as progress:
         task = progress.add_task("demo", total=len(sections))

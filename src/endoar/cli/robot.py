@@ -25,10 +25,12 @@ def sim(
     drift_k_per_min: float = typer.Option(0.0, "--drift-k-per-min", help="Slow body-temperature drift, K/min."),
     base_motion_mm: float = typer.Option(0.0, "--base-motion-mm", help="Amplitude of a slow sway of the robot's mount, mm (0 = fixed)."),
     ideal: bool = typer.Option(False, "--ideal", help="No model mismatch (no gravity, hysteresis or twist)."),
+    video: bool = typer.Option(False, "--video", help="Also render the tip camera over the LEGO-like tabletop to /video (same clock)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
-    """Run the robot twin and record every FBG sample with its ground truth.
+    """Run the robot twin and record every FBG sample with its ground truth (and, with --video, the tip camera's
+    frames of the tabletop scene, stamped on the same clock).
 
     JSON keys: n_samples, fbg_rate_hz, tip_range_mm (largest tip distance from rest), max_strain_ue (glass, at a
     grating), shift_range_pm ([min, max] over all gratings), seconds (wall time), plus n_camera_frames,
@@ -85,12 +87,21 @@ def sim(
     from tqdm import tqdm
 
     total = twin.n_samples(duration_s) + len(twin.camera_times(duration_s)[0])
+    scene = None
+    if video:
+        from endoar.pipeline.records import VideoFrame
+        from endoar.twin.tabletop import TabletopScene, tabletop_camera
+
+        scene = TabletopScene(seed=seed, camera=tabletop_camera())
     with McapRecorder(out, overwrite=overwrite, metadata=metadata) as recorder:
         for event in tqdm(twin.stream(scenario, duration_s, max_pressure_kpa=max_pressure_kpa), total=total,
                           desc=f"robot {scenario}", unit="event", disable=as_json or total < 2000, leave=False):
             if isinstance(event, CameraTruth):
                 recorder.write_tracking(TrackingSample(event.t_ns, event.frame_number, {"camera": ToolPose(event.world_from_camera)}),
                                         "/camera_truth", tf=False)
+                if scene is not None:
+                    frame = scene.render(event.world_from_camera, (event.t_ns - twin.t0_ns) * 1e-9, frame_index=event.frame_number)
+                    recorder.write_video(VideoFrame(event.t_ns, event.frame_number, frame.rgb))
                 n_frames += 1
                 continue
             s = event.state
@@ -120,6 +131,8 @@ def sim(
             stats["silicone_max"] = max(stats["silicone_max"], float(np.max(np.abs(event.silicone_strain))))
             stats["bend_max"] = max(stats["bend_max"], s.arc.bending_angle_rad)
             stats["n"] += 1
+    if scene is not None:
+        scene.close()
     seconds = time.perf_counter() - t0
     emit({
         "n_samples": stats["n"], "fbg_rate_hz": fbg_rate_hz, "tip_range_mm": stats["tip_max"],
