@@ -317,3 +317,17 @@ def test_feature_anchored_on_the_phantom_wall_with_ray_cast_depth():
         assert abs(depth_b[v, u] - z) < 0.05 * z
         checked += 1
     assert checked >= 3
+
+
+def test_exact_depth_occlusion_hides_a_point_just_behind_an_edge():
+    """The lenient 3x3-max test lets a point behind a fold edge show; the exact (bilinear) one hides it."""
+    from endoar.ar.annotations import _occluded
+
+    depth = np.full((9, 9), 10.0)
+    depth[:, 5:] = 20.0  # a fold edge: near wall on the left, far wall on the right
+    pixel = np.array([[4.0, 4.0]])  # on the near wall, next to the edge
+    behind = np.array([14.0])  # 4 mm behind the near wall
+    assert not _occluded(depth, pixel, behind, 1.0, 0.05, window=3)[0]  # shows through (3x3 max sees 20 mm)
+    assert _occluded(depth, pixel, behind, 0.25, 0.0, window=1)[0]
+    on_surface = np.array([10.1])
+    assert not _occluded(depth, pixel, on_surface, 0.25, 0.0, window=1)[0]

@@ -63,7 +63,7 @@ def test_feature_ar_section_files(built):
 
 def test_feature_demo_runs_the_ar_section_after_depth(tmp_path, monkeypatch, capsys):
     from endoar.cli.entry_points import main
-    from endoar.report import ar_section, depth_section, foundations, twin_section
+    from endoar.report import ar_section, depth_section, foundations, fusion_section, robot_section, twin_section
 
     calls = []
 
@@ -77,8 +77,10 @@ def test_feature_demo_runs_the_ar_section_after_depth(tmp_path, monkeypatch, cap
     monkeypatch.setattr(twin_section, "build_twin", fake("twin"))
     monkeypatch.setattr(depth_section, "build_depth", fake("depth"))
     monkeypatch.setattr(ar_section, "build_ar", fake("ar"))
+    monkeypatch.setattr(robot_section, "build_robot", fake("robot"))
+    monkeypatch.setattr(fusion_section, "build_fusion", fake("fusion"))
     assert main(["demo", "--out", str(tmp_path), "--json"]) == 0
-    assert calls == ["foundations", "twin", "depth", "ar"]
+    assert calls == ["foundations", "twin", "depth", "ar", "robot", "fusion"]
     data = json.loads(capsys.readouterr().out)
     assert data["ar_ok"] is True and (tmp_path / "report.html").is_file()
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from endoar.ar.annotations import AnnotationStore, place_annotation, place_polyline, project_annotations
 from endoar.ar.guidance import GuidanceMonitor
-from endoar.ar.overlay import HudInfo, OverlayLayers, OverlayScene, render_overlay
+from endoar.ar.overlay import EXACT_DEPTH_OCCLUSION, HudInfo, OverlayLayers, OverlayScene, render_overlay
 from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import invert_transform
 from endoar.pipeline.records import now_ns
@@ -221,7 +221,7 @@ class LiveSession:
         hud = HudInfo(latency_ms=self._last_latency_ms(), fps=fps, warnings=(report.message,),
                       level=report.level.value)
         out = render_overlay(image, self.camera, pose, annotations=self.store, scene=self.overlay_scene,
-                             depth_mm=depth, layers=layers, hud=hud, distort=True)
+                             depth_mm=depth, layers=layers, hud=hud, distort=True, exact_depth=True)
         encoded, mime = self._encode(out)
         latency_ms = (now_ns() - t_ns) / 1e6
         with self._lock:
@@ -363,7 +363,8 @@ class LiveSession:
         if f is None:
             return {}
         out = {}
-        for p in project_annotations(self.store, self.camera, f.world_from_camera, f.depth_mm, distort=True):
+        for p in project_annotations(self.store, self.camera, f.world_from_camera, f.depth_mm, distort=True,
+                                     **EXACT_DEPTH_OCCLUSION):  # the UI's depth is the twin's oracle
             out[p.id] = {"pixels_px": np.where(np.isfinite(p.pixels), p.pixels, -1.0).round(2).tolist(),
                          "visible": p.visible.tolist()}
         return out

@@ -525,8 +525,13 @@ class ProjectedAnnotation(NamedTuple):
     distance_mm: np.ndarray
 
 
-def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: float, rel: float) -> np.ndarray:
-    """True where the point lies behind the surface around its pixel (3x3 max of the finite depths)."""
+def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: float, rel: float,
+              window: int = 3) -> np.ndarray:
+    """True where the point lies behind the surface around its pixel.
+
+    window 3: the surface is the 3x3 max of the finite depths (lenient: for network depth, whose edges are soft);
+    window 1: the depth bilinearly interpolated at the point's sub-pixel position (for exact depth; where a
+    neighbour is invalid, the max of the finite ones)."""
     h, w = depth_map.shape
     out = np.zeros(len(z), dtype=bool)
     for i, ((u, v), zi) in enumerate(zip(pixels, z)):
@@ -535,8 +540,18 @@ def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: 
         iu, iv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
         if not (0 <= iu < w and 0 <= iv < h):
             continue
-        patch = depth_map[max(0, iv - 1):iv + 2, max(0, iu - 1):iu + 2]
-        patch = patch[np.isfinite(patch) & (patch > 0)]
+        if window == 1:
+            u0, v0 = int(np.clip(np.floor(u), 0, w - 2)), int(np.clip(np.floor(v), 0, h - 2))
+            quad = depth_map[v0:v0 + 2, u0:u0 + 2]
+            fu, fv = float(np.clip(u - u0, 0, 1)), float(np.clip(v - v0, 0, 1))
+            if np.all(np.isfinite(quad) & (quad > 0)):
+                surface = float((1 - fv) * ((1 - fu) * quad[0, 0] + fu * quad[0, 1]) + fv * ((1 - fu) * quad[1, 0] + fu * quad[1, 1]))
+                out[i] = zi > surface + tol_mm + rel * surface
+                continue
+            patch = quad[np.isfinite(quad) & (quad > 0)]
+        else:
+            patch = depth_map[max(0, iv - 1):iv + 2, max(0, iu - 1):iu + 2]
+            patch = patch[np.isfinite(patch) & (patch > 0)]
         if len(patch) == 0:
             continue  # no evidence of occlusion
         surface = float(patch.max())
@@ -546,7 +561,7 @@ def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: 
 
 def project_annotations(annotations, camera: CameraModel, world_from_camera, depth_map=None, *,
                         tolerance_mm: float = 1.0, relative_tolerance: float = 0.05,
-                        distort: bool = False) -> list[ProjectedAnnotation]:
+                        distort: bool = False, occlusion_window: int = 3) -> list[ProjectedAnnotation]:
     """Project stored annotations into a (new) view, with an occlusion test against the predicted depth.
 
     Args:
@@ -559,6 +574,7 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
             pixel by more than tolerance_mm + relative_tolerance * depth.
         relative_tolerance: see tolerance_mm (depth maps err in proportion to depth).
         distort: project with lens distortion (drawing onto the raw image).
+        occlusion_window: 3 = 3x3 max of the depth (network depth); 1 = bilinear depth at the point (exact depth).
 
     Returns:
         One ProjectedAnnotation per annotation, in store order.
@@ -586,6 +602,6 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
         inside &= (pix[:, 0] >= -0.5) & (pix[:, 0] <= w - 0.5) & (pix[:, 1] >= -0.5) & (pix[:, 1] <= h - 0.5)
         visible = inside.copy()
         if dmap is not None and np.any(inside):
-            visible[inside] &= ~_occluded(dmap, pix[inside], z[inside], tolerance_mm, relative_tolerance)
+            visible[inside] &= ~_occluded(dmap, pix[inside], z[inside], tolerance_mm, relative_tolerance, occlusion_window)
         out.append(ProjectedAnnotation(a.id, pix, visible, np.linalg.norm(p_cam, axis=1)))
     return out

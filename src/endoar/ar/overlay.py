@@ -402,11 +402,15 @@ def _marker_radius(f: float, radius_mm: float, distance_mm: float) -> float:
     return float(np.clip(f * radius_mm / max(distance_mm, 1e-6), 2.0, 30.0))
 
 
+#: occlusion test settings of `project_annotations` for exact (oracle) depth
+EXACT_DEPTH_OCCLUSION = {"tolerance_mm": 0.25, "relative_tolerance": 0.0, "occlusion_window": 1}
+
+
 def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camera, depth, layers: OverlayLayers,
-                      distort: bool, marker_radius_mm: float, colours) -> None:
+                      distort: bool, marker_radius_mm: float, colours, occlusion: dict | None = None) -> None:
     if not items:
         return
-    projected = project_annotations(items, camera, world_from_camera, depth, distort=distort)
+    projected = project_annotations(items, camera, world_from_camera, depth, distort=distort, **(occlusion or {}))
     f = 0.5 * (camera.fx + camera.fy)
     col = _colour("annotation", colours)
     hidden_col = _colour("hidden", colours)
@@ -494,7 +498,7 @@ def _draw_stale(img, pose: SyncedPose | None, colours) -> int:
 def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
                    annotations: AnnotationStore | Iterable[Annotation] = (), scene: OverlayScene | None = None,
                    depth_mm=None, layers: OverlayLayers = OverlayLayers(), hud: HudInfo | None = None,
-                   distort: bool = False, marker_radius_mm: float = 0.75) -> np.ndarray:
+                   distort: bool = False, marker_radius_mm: float = 0.75, exact_depth: bool = False) -> np.ndarray:
     """The augmented frame.
 
     Args:
@@ -509,6 +513,8 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
         hud: HudInfo (latency, fps, warnings), drawn when `layers.hud`.
         distort: the frame is the raw (distorted) image.
         marker_radius_mm: physical radius of a point annotation's disc, mm.
+        exact_depth: `depth_mm` is exact (the twin's oracle): annotations are occluded by the depth at their own
+            sub-pixel position with a 0.25 mm margin, not by the lenient 3x3 max + 1 mm + 5 % meant for network depth.
 
     Returns:
         (h, w, 3) uint8 RGB, a new array.
@@ -539,7 +545,7 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
         if layers.annotations:
             items = annotations.list() if isinstance(annotations, AnnotationStore) else list(annotations)
             _draw_annotations(out, items, camera, world_from_camera, depth, layers, distort, marker_radius_mm,
-                              colours)
+                              colours, occlusion=EXACT_DEPTH_OCCLUSION if exact_depth else {})
     else:
         banner = _draw_stale(out, pose, colours)
     if layers.hud:
