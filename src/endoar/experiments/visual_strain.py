@@ -141,6 +141,7 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
                           n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 30,
+                          consistency_sigma: float = 4.0, patience_s: float = 3.0,
                           frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
 
@@ -152,6 +153,9 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         anchor_frames: tracked VO frames of a later segment (after a VO reset) used to fit its Sim(3) to the fused
             path before its poses are used. The first segment is anchored on its first `n_init` tracked frames
             (against the kinematic path), and those frames are the ELM's initial fit.
+        consistency_sigma: the ELM learns from a VO pose only if it lies within this many predicted sigmas of the
+            ELM's own prediction (0 = off, the thesis's rule alone); see `patience_s`.
+        patience_s: a disagreement lasting longer than this is taken as FBG drift, and the VO is learned again.
         frame_hook: called with (frame, poses dict of camera poses by source) per camera frame (mosaics).
     """
     from endoar.robot.continuum import SoftRobot
@@ -202,6 +206,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     stream_std = np.full(n, np.nan)
     j_next = 0
     last_camera: tuple | None = None  # (camera pose, ELM pose at its time, e_s) of the latest usable frame
+    disagree_since: float | None = None
+    inconsistent_frames = 0
     frames = range(m)
     if progress:
         from tqdm import tqdm
@@ -274,6 +280,21 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
                                 labels = np.stack([_apply_sim3(anchors[vf.segment], r[0]) @ camera_from_tip for r in use])
                                 elm.fit(np.stack([r[2] for r in use]), labels)
         trusted = camera_pose is not None and ok_frame
+        # --- consistency: a VO pose far outside the ELM's predicted uncertainty is not learned from (a hand's
+        #     features can fool the VO with a low e_s); a disagreement that persists for `patience_s` means the
+        #     FBG side drifted (temperature, base motion) and the VO is believed again
+        if trusted and fbg_ok and elm.fitted and consistency_sigma > 0:
+            prior = elm.predict(shifts)
+            p_elm = (prior.transforms()[0] @ tip_from_camera)[:3, 3]
+            sigma_vo = float(np.sqrt(np.trace(_vo_covariance(vf.reproj_rms_px, vf.n_inliers)[3:, 3:])))
+            spread = np.hypot(float(prior.position_std_mm[0]), sigma_vo)
+            if np.linalg.norm(camera_pose[:3, 3] - p_elm) > consistency_sigma * max(spread, 0.3):
+                disagree_since = t_s if disagree_since is None else disagree_since
+                if t_s - disagree_since < patience_s:
+                    trusted = False
+                    inconsistent_frames += 1
+            else:
+                disagree_since = None
         # --- the FBG model: gated online updates after the initial fit
         if trusted and fbg_ok and elm.fitted:
             label = camera_pose @ camera_from_tip
@@ -331,7 +352,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     }
     return FusionRun(scenario, frame_t_s, truth, sources, scores | {"init_s": float(frame_t_s[min(start, m - 1)]),
                      "fusion_source_counts": counts, "wall_s": time.perf_counter() - t_wall,
-                     "vo_resets": int(vo.result().n_resets)},
+                     "vo_resets": int(vo.result().n_resets), "inconsistent_vo_frames": inconsistent_frames},
                      list(schedule.intervals), states, reproj, rates, elm_updates,
                      fusion_sources=counts, fused_fbg_rate=fused_stream, errors=errors, alignments=alignments,
                      window_start=start)
