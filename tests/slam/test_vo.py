@@ -413,3 +413,29 @@ def test_feature_tabletop_twin_occlusion_relocalises():
     assert lost[covered].mean() >= 0.6 and not lost[~covered].any()
     assert res.n_relocalisations >= 2 and res.n_resets == 0
     assert ev.errors.rmse < 0.3
+
+
+def test_feature_map_search_refinds_points_on_the_way_back(textures, truth):
+    """Out along the spiral and back the same way: on the way back the tracks of the way out are long
+    gone, so only the map search (projection of the map into the current pose + KLT from the keyframe
+    that saw them) brings the old points back, and the return ends where it started (the world frame).
+    Measured: 401 points re-found (0 without the search), ATE 0.028 mm, end 0.2 % of the path's extent
+    from the start."""
+    poses = np.concatenate([truth, truth[::-1]])
+    images = render_sequence(PINHOLE, plane_scene(textures[0]), poses)
+    runs = {}
+    for search in (True, False):
+        vo = VisualOdometry(PINHOLE, VOConfig(search_map=search))
+        for i, img in enumerate(images):
+            vo.process(img, i / FPS)
+        runs[search] = (vo, vo.result())
+    vo, res = runs[True]
+    assert res.tracked_fraction == 1.0 and res.n_resets == 0
+    assert vo._n_refound >= 200 and runs[False][0]._n_refound == 0
+    ev = ate(res, poses)
+    assert ev.errors.rmse < 0.1
+    # Back at the start: the last pose is the first camera's (world) pose.
+    last = res.frames[-1].world_from_camera
+    first = res.frames[0].world_from_camera
+    assert np.linalg.norm(last[:3, 3] - first[:3, 3]) < 0.01 * np.linalg.norm(res.frames[len(truth) - 1]
+                                                                            .world_from_camera[:3, 3])

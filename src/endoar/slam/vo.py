@@ -21,10 +21,17 @@ Pipeline (per frame, `VisualOdometry.process`):
    `cv2.solvePnPRefineLM` on the inliers. e_s = `reproj_rms_px` is the RMS re-projection error of those
    inliers. The frame is OK / WEAK / LOST by thresholds on inlier count and e_s.
 4. Keyframes when the tracked fraction of the last keyframe's points drops, the median parallax since it
-   grows, the feature count falls, or too many frames passed. At a keyframe: new corners are detected,
-   tracks seen at an earlier window keyframe are triangulated, and a windowed bundle adjustment
-   (`bundle`, scipy least_squares, robust loss, sparse Jacobian) refines the last `ba_window` keyframes and
-   their points, the two oldest window keyframes (and those outside it that see its points) held fixed.
+   grows, the feature count falls, or too many frames passed. At a keyframe: map points that no live
+   track carries (lost tracks, the table area seen a spiral revolution ago) are searched for by projecting
+   them with the current pose and KLT-tracking them from the newest stored keyframe image that saw them
+   (similar viewing direction and distance, forward-backward check, gate, pose re-fit), and become live
+   tracks again with their ids: a local loop closure that removes most drift (`_search_map`); new corners
+   are detected; tracks seen at an earlier window keyframe are triangulated if they fit every window
+   keyframe that saw them and at least `min_views` views (features on a moving object, e.g. a hand held
+   before the lens, fit two views but not three); and a windowed bundle adjustment (`bundle`, scipy
+   least_squares, robust loss, sparse Jacobian) refines the last `ba_window` keyframes and their points,
+   the two oldest window keyframes and the (at most `ba_max_fixed`) earlier keyframes that see most of
+   its points held fixed (they anchor re-found points to their first observations).
 5. After LOST, each frame tries, in order: PnP on the surviving tracks (they keep their map points);
    KLT re-tracking of the last keyframe's points from its image, started at their projections under the
    last pose, with PnP-RANSAC (short interruptions: a hand over the lens, a few dark frames); ORB
@@ -36,8 +43,9 @@ Pipeline (per frame, `VisualOdometry.process`):
    a caller to re-anchor.
 
 Cost (measured on a shared 2-core machine): KLT and PnP every frame (median 8-10 ms at 256x256),
-keyframes add triangulation, descriptors and the window bundle adjustment (median ~100 ms, max ~0.2 s,
-every ~6-14 frames), so keyframe frames are late; on average 45-65 fps at 256x256, and 28-45 fps for
+keyframes add the map search, triangulation, descriptors and the window bundle adjustment (median ~100 ms,
+max ~0.2 s, every ~6-14 frames), so keyframe frames are late; on average 40-65 fps at 256x256 (tabletop
+twin, 75 s spiral: 41 fps, Sim(3) ATE 0.39 mm), and 28-45 fps for
 1920x1080 input processed at 640x360 (the sinus clip).
 
 Scale (monocular odometry has none):
@@ -112,7 +120,11 @@ class VOConfig:
     >= `kf_parallax_px`, or `kf_max_interval` frames (never within `kf_min_interval`). Mapping:
     `min_triangulation_angle_deg`, window `ba_window` keyframes of which the oldest `ba_fixed` are held,
     `ba_max_nfev` / `ba_lsmr_maxiter` budget, robust `ba_loss` with scale `ba_f_scale_px`, `cull_px`
-    (points worse after BA are removed). Recovery: `relocalise_max_frames`, ORB / matching / RANSAC
+    (points worse after BA are removed), `min_views` (observations a new point must fit),
+    `ba_max_fixed` (held keyframes before the window), `map_keyframes` (keyframes kept, with their images,
+    for the map search). Map search (`search_map`): candidates seen from within `search_max_angle_deg` and
+    0.8-1.25x the source keyframe's distance, KLT end within `search_gate_px` of the projection, at least
+    `search_min_points` per source keyframe. Recovery: `relocalise_max_frames`, ORB / matching / RANSAC
     settings, `reloc_min_inliers`. Scale: `initial_baseline` (map units of a segment's first baseline).
     """
 
@@ -139,10 +151,11 @@ class VOConfig:
     weak_min_inliers: int = 12
     weak_max_rms_px: float = 2.5
     kf_min_tracked_ratio: float = 0.7
-    kf_parallax_px: float = 10.0
+    kf_parallax_px: float = 20.0
     kf_max_interval: int = 20
     kf_min_interval: int = 2
     min_triangulation_angle_deg: float = 1.0
+    min_views: int = 3
     ba_window: int = 6
     ba_fixed: int = 2
     ba_max_nfev: int = 10
@@ -156,7 +169,13 @@ class VOConfig:
     reloc_ratio: float = 0.8
     reloc_ransac_iterations: int = 1000
     initial_baseline: float = 1.0
-    max_map_points: int = 5000
+    max_map_points: int = 20000
+    map_keyframes: int = 120
+    search_map: bool = True
+    search_gate_px: float = 8.0
+    search_max_angle_deg: float = 25.0
+    search_min_points: int = 3
+    ba_max_fixed: int = 12
 
     def __post_init__(self):
         for name in ("max_width", "n_features", "min_features", "init_min_inliers", "ba_window", "kf_max_interval"):
@@ -449,6 +468,7 @@ class VisualOdometry:
         self._n_keyframes = 0
         self._n_resets = 0
         self._n_relocs = 0
+        self._n_refound = 0  # map points re-found by `_search_map`
         self._frames: list[VOFrame] = []
         self._seconds = 0.0
 
@@ -832,25 +852,132 @@ class VisualOdometry:
     def _make_keyframe(self, ctx) -> np.ndarray:
         """Detect, add the keyframe, triangulate, bundle-adjust; returns the refined current pose."""
         cfg = self.config
+        if cfg.search_map:
+            self._search_map(ctx)
         self._top_up(ctx)
         kf = Keyframe(ctx.index, self._pose.copy(), self._ids.copy(), self._uvu.copy(), self._uv.copy(), ctx.gray)
         kfs = self._map.keyframes
         kfs.append(kf)
-        for old in kfs[:-cfg.ba_window]:
-            old.gray = None
         self._n_keyframes += 1
         self._triangulate_new(kf, kfs[-cfg.ba_window - 1:-1])
         self._local_ba()
         self._store_descriptors(ctx.gray)
-        if len(kfs) > 4 * cfg.ba_window:  # old keyframes are not needed by the window any more
-            del kfs[: len(kfs) - 4 * cfg.ba_window]
+        keep = max(4 * cfg.ba_window, cfg.map_keyframes)  # older keyframes: no window, no map search
+        if len(kfs) > keep:
+            del kfs[: len(kfs) - keep]
         self._frames_since_kf = 0
         mapped = self._map.has(self._ids)
         self._kf_tracked = int(mapped.sum())
         self._last_kf_uv = dict(zip(self._ids.tolist(), self._uvu))
         return kf.camera_from_world.copy()
 
+    def _search_map(self, ctx) -> int:
+        """Find map points that no live track carries (lost tracks, the area seen a revolution ago) in
+        this frame: project them with the current pose, KLT them from the newest stored keyframe image
+        that observed them (started at the projection, forward-backward checked, gated), then PnP on all
+        correspondences from the current pose; the inliers become live tracks with their old ids, so the
+        keyframe and its bundle adjustment re-observe old points (local loop closure against drift).
+        Returns the number of points re-found."""
+        cfg = self.config
+        T = self._pose
+        live = set(self._ids.tolist())
+        pts = self._map.points
+        assigned: set = set()
+        groups = []
+        c_now = -T[:3, :3].T @ T[:3, 3]
+        w, h = self.work_size
+        m = cfg.border_px
+        for kf in reversed(self._map.keyframes):
+            if kf.gray is None or kf.uv_distorted is None:
+                continue
+            sel = [k for k, i in enumerate(kf.ids.tolist()) if i in pts and i not in live and i not in assigned]
+            if len(sel) < cfg.search_min_points:
+                continue
+            sel = np.asarray(sel, dtype=np.int64)
+            ids = kf.ids[sel]
+            X = self._map.xyz(ids)
+            pc = X @ T[:3, :3].T + T[:3, 3]
+            front = pc[:, 2] > 1e-9
+            # Similar viewing direction and distance as in the source keyframe (KLT has no affine model).
+            c_kf = -kf.camera_from_world[:3, :3].T @ kf.camera_from_world[:3, 3]
+            r0, r1 = X - c_kf, X - c_now
+            n0, n1 = np.linalg.norm(r0, axis=1), np.linalg.norm(r1, axis=1)
+            cos = np.sum(r0 * r1, axis=1) / np.maximum(n0 * n1, 1e-12)
+            similar = (cos > np.cos(np.radians(cfg.search_max_angle_deg))) & (n1 < 1.25 * n0) & (n1 > 0.8 * n0)
+            ok = front & similar
+            if ok.sum() < cfg.search_min_points:
+                continue
+            xy = pc[ok, :2] / pc[ok, 2:3]
+            guess = self.work_camera.project(np.column_stack([xy, np.ones(len(xy))]))
+            inside = (np.all(np.isfinite(guess), axis=1) & (guess[:, 0] >= m) & (guess[:, 0] < w - m)
+                      & (guess[:, 1] >= m) & (guess[:, 1] < h - m))
+            if inside.sum() < cfg.search_min_points:
+                continue
+            rows = sel[ok][inside]
+            assigned.update(kf.ids[rows].tolist())
+            groups.append((kf, kf.ids[rows], kf.uv_distorted[rows], guess[inside]))
+        if not groups:
+            return 0
+        trk = self._tracker
+        f_ids, f_uv = [], []
+        for kf, ids, uv0, guess in groups:
+            p0 = np.ascontiguousarray(uv0, dtype=np.float32).reshape(-1, 1, 2)
+            p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(kf.gray, ctx.gray, p0, p1, winSize=trk.win, maxLevel=1,
+                                                 criteria=trk._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                 minEigThreshold=1e-3)
+            p0b, st_b, _ = cv2.calcOpticalFlowPyrLK(ctx.gray, kf.gray, p1, p0.copy(), winSize=trk.win, maxLevel=1,
+                                                    criteria=trk._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                    minEigThreshold=1e-3)
+            fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+            p1 = p1.reshape(-1, 2).astype(np.float64)
+            good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < trk.fb_max_px)
+            good &= np.linalg.norm(p1 - guess, axis=1) < cfg.search_gate_px
+            good &= (p1[:, 0] >= 0) & (p1[:, 0] < w - 0.5) & (p1[:, 1] >= 0) & (p1[:, 1] < h - 0.5)
+            if good.any():
+                ui = np.round(p1[good, 0]).astype(int)
+                vi = np.round(p1[good, 1]).astype(int)
+                idx = np.flatnonzero(good)
+                good[idx[ctx.valid[vi, ui] == 0]] = False
+            f_ids.append(ids[good])
+            f_uv.append(p1[good])
+        f_ids = np.concatenate(f_ids)
+        f_uv = np.concatenate(f_uv)
+        if len(f_ids) == 0:
+            return 0
+        # Not where a live track already is (the same surface point under a newer id, or a clash).
+        if len(self._uv):
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(self._uv.astype(np.float64)).query(f_uv)
+            far = d > 0.5 * cfg.min_distance_px
+            f_ids, f_uv = f_ids[far], f_uv[far]
+        if len(f_ids) == 0:
+            return 0
+        f_uvu = self.work_camera.undistort_points(f_uv) if self.work_camera.has_distortion else f_uv
+        fin = np.all(np.isfinite(f_uvu), axis=1)
+        f_ids, f_uv, f_uvu = f_ids[fin], f_uv[fin], f_uvu[fin]
+        mapped = self._map.has(self._ids)
+        ids_all = np.concatenate([self._ids[mapped], f_ids])
+        uvu_all = np.concatenate([self._uvu[mapped], f_uvu])
+        sol = self._refine_pose(T, self._map.xyz(ids_all), uvu_all)
+        if sol is None:
+            return 0
+        T2, inl, rms = sol
+        n_old = int(mapped.sum())
+        if inl[:n_old].sum() < 0.8 * inl[:n_old].size:  # the re-found points pulled the pose away: refuse
+            return 0
+        new = inl[n_old:]
+        self._ids = np.concatenate([self._ids, f_ids[new]])
+        self._uv = np.concatenate([self._uv, f_uv[new].astype(np.float32)])
+        self._uvu = np.concatenate([self._uvu, f_uvu[new]])
+        self._pose = T2
+        self._n_refound += int(new.sum())
+        logger.debug("frame %d: %d map points re-found (%d candidates)", ctx.index, int(new.sum()), len(f_ids))
+        return int(new.sum())
+
     def _triangulate_new(self, kf: Keyframe, earlier: Sequence[Keyframe]) -> None:
+        cfg = self.config
         cand = kf.ids[~self._map.has(kf.ids)]
         cand_uv = kf.lookup(cand)[1]
         todo = np.ones(len(cand), bool)
@@ -863,6 +990,21 @@ class VisualOdometry:
             if len(sel) == 0:
                 continue
             X, good, _ = self._triangulate(old.camera_from_world, kf.camera_from_world, uv0[sel], cand_uv[sel])
+            # Static-scene check: the point must also fit every other window keyframe that saw its track
+            # (a feature on a moving object, e.g. a hand held before the lens, fits two views but not more).
+            n_views = np.ones(len(sel), np.int64)
+            for other in list(earlier) + [kf]:
+                if other is old:
+                    continue
+                f2, uv2 = other.lookup(cand[sel])
+                if not f2.any():
+                    continue
+                proj, z = _project(self.K, other.camera_from_world, X)
+                e2 = np.linalg.norm(proj - uv2, axis=1)
+                bad = f2 & ~((e2 < cfg.pnp_threshold_px) & (z > 0))
+                good &= ~bad
+                n_views += f2
+            good &= n_views >= cfg.min_views
             # Only settle a point with a wide enough angle; the others wait for a later keyframe.
             self._map.add_points(cand[sel[good]], X[good])
             todo[sel[good]] = False
@@ -873,7 +1015,6 @@ class VisualOdometry:
         cfg = self.config
         kfs = self._map.keyframes
         window = kfs[-cfg.ba_window:]
-        older = kfs[:-cfg.ba_window][-cfg.ba_window:]
         pid_set = set()
         for kf in window:
             pid_set.update(i for i in kf.ids.tolist() if i in self._map.points)
@@ -881,6 +1022,13 @@ class VisualOdometry:
             return
         pids = np.fromiter(pid_set, dtype=np.int64, count=len(pid_set))
         pids.sort()
+        # Held views: the keyframes before the window that see most of its points (the last ones and, once
+        # old points are re-found, those of a revolution ago: they anchor the window against drift).
+        before = kfs[:-cfg.ba_window]
+        counts = np.array([int(np.isin(kf.ids, pids, assume_unique=True).sum()) for kf in before], dtype=np.int64)
+        order = np.argsort(-counts, kind="stable")
+        pick = sorted(int(k) for k in order[: cfg.ba_max_fixed] if counts[k] > 0)
+        older = [before[k] for k in pick]
         views = older + window
         fixed = np.array([True] * len(older) + [k < cfg.ba_fixed for k in range(len(window))])
         op, oq, ouv = [], [], []
