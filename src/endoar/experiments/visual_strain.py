@@ -140,7 +140,7 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 
 
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
-                          n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 30,
+                          n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 150,
                           consistency_sigma: float = 4.0, patience_s: float = 3.0,
                           frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
@@ -314,6 +314,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         if fbg_pose is not None:
             sources["fbg"][k] = fbg_pose
         e_s = vf.reproj_rms_px if camera_pose is not None else np.inf
+        if vf.state is TrackingState.WEAK:  # few inliers: never the camera alone (at least the mid-blend)
+            e_s = max(e_s, 0.5 * (gate.lower_px + gate.upper_px))
         fused = gate(int(run.camera_t_ns[k]), camera_pose, e_s, fbg_pose, fbg_std)
         sources["fusion"][k] = fused.world_from_tip
         fused_source[k] = fused.source
