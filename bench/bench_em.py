@@ -37,7 +37,7 @@ from endoar.devices.em_field import (
     steel_instrument_near,
 )
 from endoar.geometry.transforms import make_transform
-from endoar.pipeline.records import ToolStatus
+from endoar.streams.records import ToolStatus
 
 
 def _trajectory_poses(n: int, rate_hz: float = 40.0) -> np.ndarray:

@@ -37,7 +37,7 @@ def _one(run: str, size: tuple[int, int], frames: int) -> dict:
 
     import numpy as np
 
-    from endoar.ar.stability import follow_scripted_annotation
+    from endoar.experiments.stability import follow_scripted_annotation
     from endoar.pipeline.live import LiveTwinPipeline
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough

@@ -55,8 +55,8 @@ def _frames(n: int, seed: int = 0) -> list[np.ndarray]:
 
 def run_case(case: str, duration_s: float, tmp: Path) -> dict:
     from endoar.geometry.transforms import make_transform
-    from endoar.pipeline.record import McapRecorder, iter_messages
-    from endoar.pipeline.records import DepthFrame, ToolPose, TrackingSample, VideoFrame
+    from endoar.io.mcap import McapRecorder, iter_messages
+    from endoar.streams.records import DepthFrame, ToolPose, TrackingSample, VideoFrame
     from scipy.spatial.transform import Rotation
 
     fmt = "jpeg" if case.startswith("jpeg") else "png"

@@ -37,7 +37,7 @@ def test_exception_serve_bad_args(capsys):
 
 
 def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
-    from endoar.pipeline.record import read_tracking, read_video
+    from endoar.io.mcap import read_tracking, read_video
 
     rec = tmp_path / "live.mcap"
     code = main(["ar", "live", "--path", "oracle", "--duration", "1.5", "--rate", "20", "--size", "64x64",

@@ -14,7 +14,7 @@ from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedE
 from endoar.devices.em_field import SensorCoils
 from endoar.devices.video import SimulatedEndoscopeSource
 from endoar.geometry.transforms import invert_transform
-from endoar.pipeline.record import McapRecorder
+from endoar.io.mcap import McapRecorder
 
 SIZE = (64, 64)
 FPS = 25.0
@@ -59,7 +59,7 @@ def _args(d, *extra):
 
 def test_feature_ar_run_video_file_and_mcap_tracker(session, capsys, tmp_path):
     from endoar.pipeline.ar_runner import TOPIC_OVERLAY
-    from endoar.pipeline.record import read_depth, read_tracking, read_video
+    from endoar.io.mcap import read_depth, read_tracking, read_video
 
     d, n_frames, n_samples = session
     rec = tmp_path / "run.mcap"

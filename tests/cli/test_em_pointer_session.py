@@ -12,7 +12,7 @@ from endoar.anatomy.phantom import make_nasal_phantom
 from endoar.cli.entry_points import main
 from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
 from endoar.geometry.transforms import invert_transform, make_transform, relative_error
-from endoar.pipeline.record import McapRecorder
+from endoar.io.mcap import McapRecorder
 
 TIP_IN_STYLUS = np.array([0.0, 0.0, 18.0])  # EM stylus: sensor 18 mm behind the tip
 

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from endoar.pipeline.record import read_fbg, read_tracking
+from endoar.io.mcap import read_fbg, read_tracking
 
 ENDOAR = [sys.executable, "-m", "endoar.cli.entry_points"]
 
@@ -67,7 +67,7 @@ def test_bad_input_exits_2(tmp_path, recording):
 
 
 def test_robot_sim_with_tip_camera_video(tmp_path):
-    from endoar.pipeline.record import read_video
+    from endoar.io.mcap import read_video
 
     out = tmp_path / "video.mcap"
     proc = run("robot", "sim", "--scenario", "sweep", "--duration", "1", "--video", "--out", str(out), "--json")

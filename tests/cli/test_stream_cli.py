@@ -9,8 +9,8 @@ import pytest
 
 from endoar.cli.entry_points import main
 from endoar.io.plus import write_plus
-from endoar.pipeline.record import McapRecorder
-from endoar.pipeline.records import ToolPose, TrackingSample
+from endoar.io.mcap import McapRecorder
+from endoar.streams.records import ToolPose, TrackingSample
 from test_acquisition import TIP, pointer_session  # tests/registration is on sys.path via conftest below
 
 LANDMARKS = np.array([[0, 0, 0], [30, 5, 2], [15, 40, -5], [-20, 25, 10], [-10, -15, 20], [25, -20, 30]], float)

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from endoar.cli.entry_points import main
-from endoar.pipeline.record import read_tracking
+from endoar.io.mcap import read_tracking
 
 
 def _run(capsys, argv):

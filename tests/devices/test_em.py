@@ -37,7 +37,7 @@ from endoar.devices.em_field import (
 from endoar.devices.source import Source
 from endoar.errors import DeviceError, EndoarError, ShapeError
 from endoar.geometry.transforms import make_transform
-from endoar.pipeline.records import ToolStatus, TrackingSample
+from endoar.streams.records import ToolStatus, TrackingSample
 from endoar.twin.trajectories import Trajectory
 
 GEN = FieldGenerator()

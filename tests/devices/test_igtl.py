@@ -31,7 +31,7 @@ from endoar.devices.igtl import (  # noqa: E402
 from endoar.devices.source import Source  # noqa: E402
 from endoar.errors import DeviceError, ShapeError  # noqa: E402
 from endoar.geometry.transforms import make_transform  # noqa: E402
-from endoar.pipeline.records import ToolStatus, TrackingSample, VideoFrame  # noqa: E402
+from endoar.streams.records import ToolStatus, TrackingSample, VideoFrame  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -292,7 +292,7 @@ def test_feature_points_round_trip(server):
 def test_feature_write_records_as_sink(server, rng):
     t = _random_transform(rng)
     frame = rng.integers(0, 256, (8, 12, 3), dtype=np.uint8)
-    from endoar.pipeline.records import ToolPose
+    from endoar.streams.records import ToolPose
 
     sample = TrackingSample(1, 1, {"Scope": ToolPose(t), "Pointer": ToolPose.missing()}, 1.7e9)
     with IGTLReceiver("127.0.0.1", server.port) as rx:

@@ -15,7 +15,7 @@ from endoar.devices.ndi import NDITrackerConfig, NDITrackerSource, sample_from_f
 from endoar.devices.source import Source
 from endoar.errors import DeviceError
 from endoar.geometry.transforms import make_transform
-from endoar.pipeline.records import ToolStatus, TrackingSample
+from endoar.streams.records import ToolStatus, TrackingSample
 
 
 def _pose(seed):

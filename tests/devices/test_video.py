@@ -13,7 +13,7 @@ import pytest
 from endoar.devices.source import Source
 from endoar.devices.video import SimulatedEndoscopeSource, VideoCaptureSource
 from endoar.errors import DeviceError
-from endoar.pipeline.records import VideoFrame
+from endoar.streams.records import VideoFrame
 
 N, W, H, FPS = 12, 64, 48, 25.0
 

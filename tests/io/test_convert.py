@@ -11,8 +11,8 @@ from endoar.geometry.transforms import make_transform
 from endoar.io.convert import convert, read_tracking_any, tracking_format, write_tracking_any
 from endoar.io.plus import read_plus, write_plus
 from endoar.io.text import read_pose_files, read_tum
-from endoar.pipeline.record import McapRecorder, read_tracking, read_video
-from endoar.pipeline.records import ToolPose, ToolStatus, TrackingSample
+from endoar.io.mcap import McapRecorder, read_tracking, read_video
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 
 LAPAROSCOPE = "scikit-surgerycalibration/tests/data/laparoscope_calibration/cbh-viking/snapshots-metal-1"
 

@@ -13,7 +13,7 @@ from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import make_transform
 from endoar.io.plus import read_plus, read_plus_tracking, split_transform_name, write_plus
 from endoar.io.text import read_pose_files
-from endoar.pipeline.records import ToolPose, ToolStatus, TrackingSample
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 
 LAPAROSCOPE = "scikit-surgerycalibration/tests/data/laparoscope_calibration/cbh-viking/snapshots-metal-1"
 

@@ -16,7 +16,7 @@ from endoar.devices.video import SimulatedEndoscopeSource, VideoCaptureSource
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.transforms import invert_transform
 from endoar.pipeline.ar_runner import ARView, build_ar_runner
-from endoar.pipeline.records import ToolPose, TrackingSample
+from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.runner import Runner
 from endoar.pipeline.sync import SyncStatus
 

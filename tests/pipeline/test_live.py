@@ -11,7 +11,7 @@ from endoar.ar.overlay import OverlayLayers
 from endoar.errors import FrameError
 from endoar.geometry.transforms import invert_transform
 from endoar.pipeline.live import LiveTwinPipeline
-from endoar.pipeline.records import ToolPose, TrackingSample
+from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.sync import SyncStatus
 
 SIZE = (96, 96)

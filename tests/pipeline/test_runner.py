@@ -10,7 +10,7 @@ import pytest
 
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import make_transform
-from endoar.pipeline.records import ToolPose, TrackingSample, VideoFrame
+from endoar.streams.records import ToolPose, TrackingSample, VideoFrame
 from endoar.pipeline.runner import (
     AsyncResult,
     AsyncStage,
@@ -306,7 +306,7 @@ class _LiveStream:
         pass
 
     def __iter__(self):
-        from endoar.pipeline.records import now_ns
+        from endoar.streams.records import now_ns
 
         start = time.monotonic()
         for k in range(self.n):

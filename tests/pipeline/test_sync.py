@@ -14,7 +14,7 @@ from strategies import transforms
 from endoar.calibration.temporal import estimate_time_offset
 from endoar.errors import ShapeError
 from endoar.geometry.transforms import interpolate_transforms, invert_transform, make_transform, rotation_angle
-from endoar.pipeline.records import ToolPose, ToolStatus, TrackingSample
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 from endoar.pipeline.sync import (
     PoseBuffer,
     SyncedPose,

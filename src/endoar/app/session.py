@@ -38,8 +38,8 @@ from endoar.ar.guidance import GuidanceMonitor
 from endoar.ar.overlay import EXACT_DEPTH_OCCLUSION, HudInfo, OverlayLayers, OverlayScene, render_overlay
 from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import invert_transform
-from endoar.pipeline.records import now_ns
-from endoar.pipeline.sync import SyncedPose
+from endoar.streams.records import now_ns
+from endoar.streams.synced import SyncedPose
 
 __all__ = ["LiveFrame", "LiveSession", "UI_LAYERS"]
 

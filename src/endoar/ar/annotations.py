@@ -44,8 +44,8 @@ from endoar.checks import check_shape
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform, invert_transform
-from endoar.pipeline.records import now_ns
-from endoar.pipeline.sync import SyncedPose
+from endoar.streams.records import now_ns
+from endoar.streams.synced import SyncedPose
 
 __all__ = [
     "AnnotationKind",

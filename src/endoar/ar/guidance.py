@@ -25,7 +25,7 @@ import trimesh
 
 from endoar.checks import check_shape
 from endoar.geometry.transforms import check_transform, invert_transform
-from endoar.pipeline.sync import SyncedPose
+from endoar.streams.synced import SyncedPose
 from endoar.registration.surface import MeshIndex
 
 __all__ = ["WarningLevel", "GuidanceThresholds", "StructureDistance", "GuidanceReport", "GuidanceMonitor"]

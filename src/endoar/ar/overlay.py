@@ -39,7 +39,7 @@ from endoar.checks import check_shape
 from endoar.errors import ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform, invert_transform
-from endoar.pipeline.sync import SyncedPose
+from endoar.streams.synced import SyncedPose
 
 __all__ = [
     "OverlayLayers",

@@ -57,7 +57,7 @@ def stability(
     """
     import json
 
-    from endoar.ar.stability import evaluate_stability, stability_figures
+    from endoar.experiments.stability import evaluate_stability, stability_figures
 
     if not 1 <= trials <= 50:
         raise UserError(f"--trials: expected 1..50, got {trials}")
@@ -121,7 +121,7 @@ def live(
 
     from rich.progress import Progress
 
-    from endoar.ar.stability import follow_scripted_annotation
+    from endoar.experiments.stability import follow_scripted_annotation
     from endoar.pipeline.live import LiveTwinPipeline
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
@@ -154,7 +154,7 @@ def live(
             typer.echo(f"endoar ar live: OpenIGTLink on localhost:{bridge.port} (Slicer: OpenIGTLinkIF, Client)",
                        err=True)
         if record is not None:
-            from endoar.pipeline.record import McapRecorder
+            from endoar.io.mcap import McapRecorder
 
             record.parent.mkdir(parents=True, exist_ok=True)
             recorder = McapRecorder(record, image_format="jpeg", metadata={"source": "endoar ar live"})
@@ -233,7 +233,7 @@ def _tracker_source(spec: str, tool: str):
     if not path.is_file():
         raise UserError(f"--tracker: recording {spec!r} not found")
     from endoar.errors import EndoarError
-    from endoar.pipeline.record import TOPIC_TRACKING, McapReplay
+    from endoar.io.mcap import TOPIC_TRACKING, McapReplay
 
     try:
         return McapReplay(path, topics=[TOPIC_TRACKING], speed=1.0)  # paced and re-stamped on the host clock
@@ -336,7 +336,7 @@ def run(
             typer.echo(f"endoar ar run: OpenIGTLink on localhost:{bridge.port} (Slicer: OpenIGTLinkIF, Client)",
                        err=True)
         if record is not None:
-            from endoar.pipeline.record import McapRecorder
+            from endoar.io.mcap import McapRecorder
 
             recorder = McapRecorder(record, image_format="jpeg",
                                     metadata={"source": "endoar ar run", "video": video, "tracker": tracker,

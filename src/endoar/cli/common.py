@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from endoar.errors import EndoarError
+from endoar.jsonable import to_jsonable  # noqa: F401 - re-exported for the commands
 
 logger = logging.getLogger(__name__)
 
@@ -31,26 +32,6 @@ def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
     if quiet:
         level = logging.ERROR
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-
-
-def to_jsonable(value: Any) -> Any:
-    """Plain JSON types from numpy arrays/scalars, dataclass dicts, paths; NaN/inf become None."""
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    if hasattr(value, "__fspath__"):
-        return str(value)
-    return value
 
 
 def emit(result: dict, as_json: bool, title: str = "") -> None:

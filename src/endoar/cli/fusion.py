@@ -42,7 +42,7 @@ def elm(
     import numpy as np
 
     from endoar.fusion.online import label_mask_at_rate, noisy_labels, run_online
-    from endoar.pipeline.record import TOPIC_FBG, TOPIC_GROUND_TRUTH, iter_messages, read_fbg, read_tracking
+    from endoar.io.mcap import TOPIC_FBG, TOPIC_GROUND_TRUTH, iter_messages, read_fbg, read_tracking
 
     if not data.is_file():
         raise UserError(f"--data: no such file {data}")

@@ -41,8 +41,8 @@ def sim(
     import numpy as np
 
     from endoar.geometry.transforms import make_transform
-    from endoar.pipeline.record import McapRecorder
-    from endoar.pipeline.records import ToolPose, TrackingSample
+    from endoar.io.mcap import McapRecorder
+    from endoar.streams.records import ToolPose, TrackingSample
     from endoar.robot.continuum import SoftRobot
     from endoar.twin.soft_robot import SCENARIOS, CameraTruth, RobotTwin
 
@@ -89,7 +89,7 @@ def sim(
     total = twin.n_samples(duration_s) + len(twin.camera_times(duration_s)[0])
     scene = None
     if video:
-        from endoar.pipeline.records import VideoFrame
+        from endoar.streams.records import VideoFrame
         from endoar.twin.tabletop import TabletopScene, tabletop_camera
 
         scene = TabletopScene(seed=seed, camera=tabletop_camera())

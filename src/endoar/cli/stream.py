@@ -43,7 +43,7 @@ def convert(
 
 def _summarise(samples: Iterable, forward=None, limit_s: float | None = None) -> dict:
     """Consume tracking samples (optionally forwarding each to a sink); count per-tool status."""
-    from endoar.pipeline.records import TrackingSample
+    from endoar.streams.records import TrackingSample
 
     counts: dict[str, dict[str, int]] = {}
     n = 0
@@ -77,7 +77,7 @@ def replay(
     JSON keys: n_samples, duration_s, rate_hz, tools {tool: {status: count}}, source.
     """
     from endoar.io.convert import read_tracking_any, tracking_format
-    from endoar.pipeline.record import McapReplay
+    from endoar.io.mcap import McapReplay
 
     if not recording.is_file():
         raise UserError(f"{recording}: file not found")
@@ -129,7 +129,7 @@ def record(
 
     JSON keys: out, n_samples, duration_s, rate_hz, tools.
     """
-    from endoar.pipeline.record import McapRecorder
+    from endoar.io.mcap import McapRecorder
 
     if duration_s <= 0:
         raise UserError(f"--duration must be > 0, got {duration_s}")

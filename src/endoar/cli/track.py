@@ -42,8 +42,8 @@ def sim(
     )
     from endoar.devices.em_field import steel_instrument_near
     from endoar.geometry.transforms import invert_transform
-    from endoar.pipeline.record import McapRecorder
-    from endoar.pipeline.records import ToolPose, TrackingSample
+    from endoar.io.mcap import McapRecorder
+    from endoar.streams.records import ToolPose, TrackingSample
     from endoar.twin.trajectories import forward_backward
 
     if duration_s <= 0 or rate_hz <= 0 or not 0 <= dropout < 1 or latency_ms < 0 or distortion_mm < 0:

@@ -49,7 +49,7 @@ from endoar.devices.em_field import (
 )
 from endoar.errors import DeviceError, ShapeError
 from endoar.geometry.transforms import check_transform, interpolate_transforms, make_transform
-from endoar.pipeline.records import ToolPose, ToolStatus, TrackingSample, now_ns
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample, now_ns
 
 logger = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ expansion alpha = 0.55e-6 /K and thermo-optic coefficient xi = 5.9e-6 /K (10.0 p
 swept-laser interrogator at 1 kHz), quantises to the interrogator's resolution, and flags a grating whose peak left
 its WDM window (then its shift is NaN and the sample's `valid` mask says so, as a real interrogator loses the peak).
 The real-device face is a recording: any interrogator's output written as `FBGSample`s to MCAP replays through
-`pipeline.record`.
+`io.mcap`.
 """
 
 from __future__ import annotations
@@ -22,49 +22,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from endoar.checks import check_shape
-from endoar.errors import ShapeError
+from endoar.streams.records import FBGSample
 
 __all__ = ["FBGSample", "BraggGratings", "SimulatedInterrogator", "PHOTOELASTIC", "THERMAL_EXPANSION", "THERMO_OPTIC"]
 
 PHOTOELASTIC = 0.22
 THERMAL_EXPANSION = 0.55e-6
 THERMO_OPTIC = 5.9e-6
-
-
-@dataclass(frozen=True, eq=False)
-class FBGSample:
-    """One interrogator reading of all gratings of a fibre.
-
-    Attributes:
-        t_ns: host monotonic acquisition time, ns.
-        frame_number: the interrogator's sample counter.
-        wavelength_pm: (n,) float64 Bragg peak wavelengths, pm; NaN where the peak was lost.
-        shift_pm: (n,) float64 shifts from the reference spectrum (the robot at rest, thesis lambda_0), pm; NaN lost.
-        device_time_s: the interrogator's own timestamp, s, if any.
-    """
-
-    t_ns: int
-    frame_number: int
-    wavelength_pm: np.ndarray
-    shift_pm: np.ndarray
-    device_time_s: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("wavelength_pm", "shift_pm"):
-            arr = np.array(getattr(self, name), dtype=np.float64, copy=True).reshape(-1)
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
-        if self.wavelength_pm.shape != self.shift_pm.shape:
-            raise ShapeError(f"shift_pm: expected shape {self.wavelength_pm.shape} like wavelength_pm, got {self.shift_pm.shape}")
-
-    @property
-    def valid(self) -> np.ndarray:
-        """(n,) bool: the grating's peak was found."""
-        return np.isfinite(self.shift_pm)
-
-    @property
-    def ok(self) -> bool:
-        return bool(np.all(self.valid))
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ The transport is our own: pyigtl's `OpenIGTLinkClient` / `OpenIGTLinkServer` do 
 closes (an empty `recv` is read as "no message"), cannot detect a half-open peer, print tracebacks to
 stderr, serve one client at a time, install SIGINT/SIGTERM handlers (which fails off the main thread),
 and poll with 10 ms sleeps. Here every connection runs in a background thread, writes into latest-value
-slots (`endoar.pipeline.latest.LatestValue`) and never raises into the pipeline.
+slots (`endoar.streams.latest.LatestValue`) and never raises into the pipeline.
 
 Receiving (PLUS Server -> endoar):
 
@@ -51,8 +51,8 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
 
 from endoar.checks import check_shape
 from endoar.errors import DeviceError, ShapeError
-from endoar.pipeline.latest import LatestValue
-from endoar.pipeline.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame, now_ns
+from endoar.streams.latest import LatestValue
+from endoar.streams.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame, now_ns
 
 __all__ = [
     "DEFAULT_PORT",

@@ -33,7 +33,7 @@ from typing import Iterator, Mapping
 import numpy as np
 
 from endoar.errors import DeviceError
-from endoar.pipeline.records import ToolPose, TrackingSample, now_ns
+from endoar.streams.records import ToolPose, TrackingSample, now_ns
 
 __all__ = ["TRACKER_TYPES", "NDITrackerConfig", "NDITrackerSource", "sample_from_frame"]
 

@@ -54,7 +54,7 @@ from typing import Iterator
 import numpy as np
 
 from endoar.errors import DeviceError
-from endoar.pipeline.records import VideoFrame, now_ns
+from endoar.streams.records import VideoFrame, now_ns
 
 __all__ = ["VideoCaptureSource", "SimulatedEndoscopeSource", "STYLES"]
 

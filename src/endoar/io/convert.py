@@ -25,7 +25,7 @@ import numpy as np
 from endoar.errors import DataError
 from endoar.io.plus import read_plus, write_plus
 from endoar.io.text import read_tum, write_tum
-from endoar.pipeline.records import ToolPose, TrackingSample
+from endoar.streams.records import ToolPose, TrackingSample
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ def read_tracking_any(path, *, tool: str | None = None, reference: str | None = 
     if reference is not None and fmt not in ("mha", "nrrd"):
         raise DataError(f"reference: only applies to PLUS sequence files, not {fmt} ({path})")
     if fmt == "mcap":
-        from endoar.pipeline.record import read_tracking
+        from endoar.io.mcap import read_tracking
 
         return _select(read_tracking(path, topic), tool, str(path))
     if fmt in ("mha", "nrrd"):
@@ -158,7 +158,7 @@ def write_tracking_any(path, samples: Sequence[TrackingSample], *, tool: str | N
         return len(rows), (name,)
     samples = _select(samples, tool, "the input")
     if fmt == "mcap":
-        from endoar.pipeline.record import McapRecorder
+        from endoar.io.mcap import McapRecorder
 
         with McapRecorder(path, overwrite=True) as rec:
             for s in samples:

@@ -50,7 +50,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from endoar.errors import DataError, ShapeError
-from endoar.pipeline.records import ToolPose, ToolStatus, TrackingSample, VideoFrame
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample, VideoFrame
 
 logger = logging.getLogger(__name__)
 

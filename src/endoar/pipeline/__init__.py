@@ -1,1 +1,1 @@
-"""The live pipeline: records, synchronisation, the runner, recording and replay."""
+"""The live pipeline: pose synchronisation, the threaded runner, the live assemblies (records: `endoar.streams`, MCAP: `endoar.io.mcap`)."""

@@ -56,7 +56,7 @@ from endoar.ar.overlay import HudInfo, OverlayLayers, OverlayScene, render_overl
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform
-from endoar.pipeline.records import DepthFrame, TrackingSample, VideoFrame, now_ns
+from endoar.streams.records import DepthFrame, TrackingSample, VideoFrame, now_ns
 from endoar.pipeline.runner import AsyncResult, AsyncStage, LiveFrame, Runner, Stage, pose_stage, undistort_stage
 from endoar.pipeline.sync import PoseBuffer, SyncedPose, SyncStatus
 

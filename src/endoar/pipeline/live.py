@@ -40,7 +40,7 @@ from endoar.ar.overlay import HudInfo, OverlayLayers, OverlayScene, render_overl
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform, invert_transform
-from endoar.pipeline.records import DepthFrame, TrackingSample, VideoFrame
+from endoar.streams.records import DepthFrame, TrackingSample, VideoFrame
 from endoar.pipeline.runner import LatencyStats
 from endoar.pipeline.sync import PoseBuffer, SyncedPose, SyncStatus
 

@@ -49,8 +49,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from endoar.pipeline.latest import LatestValue
-from endoar.pipeline.records import TrackingSample, VideoFrame, now_ns
+from endoar.streams.latest import LatestValue
+from endoar.streams.records import TrackingSample, VideoFrame, now_ns
 from endoar.pipeline.sync import PoseBuffer, SyncedPose
 
 __all__ = [

@@ -1,10 +1,10 @@
 """AR end-to-end section of the demo report: the whole surgical workflow on the digital twin.
 
-Runs `endoar.ar.twin_workflow.run_workflow` on the seeded nasal phantom -- scope calibration (intrinsics
+Runs `endoar.experiments.twin_workflow.run_workflow` on the seeded nasal phantom -- scope calibration (intrinsics
 from simulated chessboard views, hand-eye from EM + PnP, EM latency from a sweep), pivot calibration of
 the EM pointer, pointer-based registration of the phantom, then the live pipeline flying the scope
 through the airway on those *estimates* with fused-network depth, scripted annotations and proximity
-guidance -- followed by the stability protocol of thesis 4.3.2 (`endoar.ar.stability`). Writes the
+guidance -- followed by the stability protocol of thesis 4.3.2 (`endoar.experiments.stability`). Writes the
 tables next to the thesis's figures, the plots, a strip of augmented frames, an animated GIF (shown in
 the report) and an MP4 (linked), streamed to disk frame by frame. About 1.5-2.5 minutes on 2 CPU cores.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endoar.cli.common import to_jsonable
+from endoar.jsonable import to_jsonable
 from endoar.report.html import Report
 
 logger = logging.getLogger(__name__)
@@ -271,7 +271,7 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
     """
     import json
 
-    from endoar.ar.twin_workflow import run_workflow
+    from endoar.experiments.twin_workflow import run_workflow
     from endoar.errors import DataError
     from endoar.twin.scene import TwinScene
 
@@ -318,7 +318,7 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         t_workflow = time.perf_counter() - t0
         stab = None
         if stability_trials > 0:
-            from endoar.ar.stability import evaluate_stability
+            from endoar.experiments.stability import evaluate_stability
 
             stab = evaluate_stability(scene, path=path, trials=int(stability_trials), seed=seed,
                                       image_size=tuple(image_size))
@@ -431,7 +431,7 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
     # 5: stability
     stab_summary = None
     if stab is not None:
-        from endoar.ar.stability import KEYS, THESIS_STABILITY, stability_figures
+        from endoar.experiments.stability import KEYS, THESIS_STABILITY, stability_figures
 
         stab_summary = stab.summary()
         sec.text(

@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 from typing import Generic, TypeVar
 
-from endoar.pipeline.records import now_ns
+from endoar.streams.records import now_ns
 
 __all__ = ["LatestValue"]
 

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from endoar.pipeline.latest import LatestValue
+from endoar.streams.latest import LatestValue
 
 
 def test_smoke_empty_slot():

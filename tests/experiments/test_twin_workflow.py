@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from endoar.ar import twin_workflow as tw
+from endoar.experiments import twin_workflow as tw
 from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD
 from endoar.errors import CalibrationError
 from endoar.geometry.transforms import invert_transform, make_transform, transform_points

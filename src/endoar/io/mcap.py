@@ -39,10 +39,10 @@ from typing import Any, Iterable, Iterator, Mapping
 import cv2
 import numpy as np
 
-from endoar.devices.fbg import FBGSample
+from endoar.streams.records import FBGSample
 from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import quat_xyzw_from_transform
-from endoar.pipeline.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame, now_ns
+from endoar.streams.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame, now_ns
 
 logger = logging.getLogger(__name__)
 
@@ -184,7 +184,7 @@ SCHEMAS: dict[str, dict] = {
     ),
     "endoar.TrackingSample": _schema(
         "endoar.TrackingSample",
-        "All tools of one tracker frame (endoar.pipeline.records.TrackingSample)",
+        "All tools of one tracker frame (endoar.streams.records.TrackingSample)",
         {
             "timestamp": {**_TIME, "description": "t_ns as sec/nsec"},
             **_EXTRA,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endoar.ar.stability import KEYS, THESIS_STABILITY, evaluate_stability, latency_lag_ms
+from endoar.experiments.stability import KEYS, THESIS_STABILITY, evaluate_stability, latency_lag_ms
 
 
 class _Line:
@@ -60,7 +60,7 @@ def test_feature_oracle_stability_protocol(oracle_result):
 def test_smoke_stability_figures(oracle_result, tmp_path):
     import matplotlib.pyplot as plt
 
-    from endoar.ar.stability import stability_figures
+    from endoar.experiments.stability import stability_figures
 
     figs = stability_figures(oracle_result)
     assert [name for _, name, _ in figs] == ["ar_latency_compensation.png", "ar_depth_filter.png"]
@@ -71,7 +71,7 @@ def test_smoke_stability_figures(oracle_result, tmp_path):
 
 
 def test_feature_screen_error_is_eq_2_24_and_nan_out_of_view():
-    from endoar.ar.stability import screen_error_mm
+    from endoar.experiments.stability import screen_error_mm
     from endoar.geometry.camera import CameraModel
 
     cam = CameraModel.from_fov(90.0, (129, 129))  # f = 64.5 px, centre (64, 64), no distortion

@@ -7,7 +7,7 @@ import pytest
 
 from endoar.devices.fbg import FBGSample
 from endoar.errors import DataError
-from endoar.pipeline.record import McapRecorder, read_fbg
+from endoar.io.mcap import McapRecorder, read_fbg
 
 
 def test_fbg_round_trip(tmp_path):

@@ -19,7 +19,7 @@ from endoar.devices.source import Source
 from endoar.errors import DataError, ShapeError
 from endoar.geometry.transforms import make_transform
 from endoar.io.text import read_pose_files
-from endoar.pipeline.record import (
+from endoar.io.mcap import (
     McapRecorder,
     McapReplay,
     RecordedMessage,
@@ -30,7 +30,7 @@ from endoar.pipeline.record import (
     read_video,
     recording_info,
 )
-from endoar.pipeline.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame
+from endoar.streams.records import DepthFrame, ToolPose, ToolStatus, TrackingSample, VideoFrame
 
 T0 = 5_000_000_000  # a plausible monotonic time, ns
 DT_40HZ = 25_000_000
@@ -236,8 +236,8 @@ _CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from endoar.pipeline.record import McapRecorder
-    from endoar.pipeline.records import ToolPose, TrackingSample, VideoFrame
+    from endoar.io.mcap import McapRecorder
+    from endoar.streams.records import ToolPose, TrackingSample, VideoFrame
 
     rec = McapRecorder(sys.argv[1], flush_every=10**9, flush_interval_s=0.02)
     img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)

@@ -14,7 +14,9 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["ToolStatus", "ToolPose", "TrackingSample", "VideoFrame", "DepthFrame", "now_ns"]
+from endoar.errors import ShapeError
+
+__all__ = ["ToolStatus", "ToolPose", "TrackingSample", "VideoFrame", "DepthFrame", "FBGSample", "now_ns"]
 
 
 def now_ns() -> int:
@@ -113,3 +115,39 @@ class DepthFrame:
     frame_number: int
     depth_mm: np.ndarray
     source_t_ns: int
+
+
+@dataclass(frozen=True, eq=False)
+class FBGSample:
+    """One interrogator reading of all gratings of a fibre.
+
+    Attributes:
+        t_ns: host monotonic acquisition time, ns.
+        frame_number: the interrogator's sample counter.
+        wavelength_pm: (n,) float64 Bragg peak wavelengths, pm; NaN where the peak was lost.
+        shift_pm: (n,) float64 shifts from the reference spectrum (the robot at rest, thesis lambda_0), pm; NaN lost.
+        device_time_s: the interrogator's own timestamp, s, if any.
+    """
+
+    t_ns: int
+    frame_number: int
+    wavelength_pm: np.ndarray
+    shift_pm: np.ndarray
+    device_time_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("wavelength_pm", "shift_pm"):
+            arr = np.array(getattr(self, name), dtype=np.float64, copy=True).reshape(-1)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        if self.wavelength_pm.shape != self.shift_pm.shape:
+            raise ShapeError(f"shift_pm: expected shape {self.wavelength_pm.shape} like wavelength_pm, got {self.shift_pm.shape}")
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(n,) bool: the grating's peak was found."""
+        return np.isfinite(self.shift_pm)
+
+    @property
+    def ok(self) -> bool:
+        return bool(np.all(self.valid))
