@@ -11,7 +11,6 @@ lower bound of any KLT-based VO's cost; the ratio VO / KLT says what pose estima
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import sys
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from _report import write_result
 from endoar.experiments.visual_strain import run_fusion_experiment
 
 
@@ -66,9 +66,7 @@ def main() -> int:
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "quick": args.quick,
     }
-    (args.out / "fusion.json").write_text(json.dumps(result, indent=2))
-    for key, value in result.items():
-        print(f"{key:22s} {value:.4g}" if isinstance(value, float) else f"{key:22s} {value}")
+    write_result(args.out, "fusion", result, 22)
     return 0
 
 

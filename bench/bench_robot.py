@@ -11,7 +11,6 @@ alone, and the fibre strain alone; the real-time factor at 100 Hz and 1 kHz inte
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import resource
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import write_result
 from endoar.robot.continuum import Arc, SoftRobot
 from endoar.robot.fiber import HelicalFiber, fiber_strain
 from endoar.twin.soft_robot import RobotTwin
@@ -78,9 +78,7 @@ def main() -> int:
         "python": platform.python_version(),
         "quick": args.quick,
     }
-    (args.out / "robot.json").write_text(json.dumps(result, indent=2))
-    for key, value in result.items():
-        print(f"{key:34s} {value:.4g}" if isinstance(value, float) else f"{key:34s} {value}")
+    write_result(args.out, "robot", result, 34)
     return 0
 
 

@@ -39,8 +39,8 @@ def test_rest_reads_zero_and_temperature_moves_all_gratings_alike():
     np.testing.assert_allclose(rest.fbg.shift_pm, 0.0, atol=0.051)  # robot at rest = the reference spectrum
     # body 2 K warmer, robot at rest: every grating moves by the same amount (to its rest-wavelength ratio)
     state = twin.robot.state([0.0, 0.0, 0.0])
-    _, glass_cold = twin._glass_strain(state, 0.0)
-    _, glass_warm = twin._glass_strain(state, 2.0)
+    _, glass_cold = twin.fibre_strains(state, 0.0)
+    _, glass_warm = twin.fibre_strains(state, 2.0)
     from endoar.devices.fbg import BraggGratings
 
     g = BraggGratings()

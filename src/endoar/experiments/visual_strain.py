@@ -29,6 +29,7 @@ from endoar.fusion.elm import OnlineELM
 from endoar.fusion.fuse import PoseFilter, ThesisGate
 from endoar.geometry.transforms import interpolate_transforms, invert_transform
 from endoar.registration.points import register_points
+from endoar.slam.evaluate import align_sim3, apply_sim3
 
 logger = logging.getLogger(__name__)
 
@@ -57,15 +58,16 @@ def sim3_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
     out = {"availability": float(ok.mean()) if len(ok) else 0.0}
     if ok.sum() < 3:
         return {**out, "rmse_mm": float("nan"), "mae_mm": float("nan"), "max_mm": float("nan")}
-    reg = register_points(ref[ok], est[ok], allow_scale=True)
-    aligned = est[ok] @ reg.fixed_from_moving[:3, :3].T + reg.fixed_from_moving[:3, 3]
+    scale, rot, trans = align_sim3(est[ok], ref[ok])
+    aligned = apply_sim3(scale, rot, trans, est[ok])
     err = np.linalg.norm(aligned - ref[ok], axis=1)
     axis = np.abs(aligned - ref[ok])
     per_row = np.full(len(est), np.nan)
     per_row[ok] = err
+    sim3 = np.eye(4)
+    sim3[:3, :3], sim3[:3, 3] = scale * rot, trans
     return {**out, "rmse_mm": float(np.sqrt(np.mean(err**2))), "mae_mm": float(err.mean()), "max_mm": float(err.max()),
-            "mae_xyz_mm": axis.mean(axis=0).tolist(), "scale": float(reg.scale), "errors_mm": per_row,
-            "sim3": reg.fixed_from_moving}
+            "mae_xyz_mm": axis.mean(axis=0).tolist(), "scale": float(scale), "errors_mm": per_row, "sim3": sim3}
 
 
 @dataclass

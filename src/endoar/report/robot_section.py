@@ -92,7 +92,7 @@ def _strain_figure(twin, cases):
     for label, p, temp in cases:
         twin.robot.reset()
         state = twin.robot.state(p)
-        silicone, glass = twin._glass_strain(state, temp)
+        silicone, glass = twin.fibre_strains(state, temp)
         ax1.plot(idx, glass * 1e6, marker="o", ms=3, label=label)
         ax2.plot(idx, g.shift_pm(glass, temp), marker="o", ms=3, label=label)
     ax1.set_xlabel("grating (1 = nearest the base)")

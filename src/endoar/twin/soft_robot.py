@@ -201,7 +201,9 @@ class RobotTwin:
         step = step_k if t_s >= duration_s / 2 else 0.0
         return step + self.temperature_drift_k_per_s * t_s
 
-    def _glass_strain(self, state: RobotState, temperature_k: float) -> tuple[np.ndarray, np.ndarray]:
+    def fibre_strains(self, state: RobotState, temperature_k: float) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) silicone strain along the fibre and (n,) glass strain per grating (grating means), for a robot state
+        and a body-temperature change (K); the glass strain is what the interrogator's Bragg physics reads."""
         g = self.robot.geometry
         per_sample = fiber_strain(state.arc, self.fiber, reference_length_mm=g.length_mm,
                                   hoop_per_chamber=state.hoop_strain_per_chamber, chamber_angles=g.chamber_angles_rad,
@@ -232,7 +234,7 @@ class RobotTwin:
             t_s = k / self.fbg_rate_hz
             state = self.robot.state(pressures_at(t_s), t_s)
             temperature = self.temperature_at(scenario, t_s, duration_s, temperature_step_k)
-            silicone, glass = self._glass_strain(state, temperature)
+            silicone, glass = self.fibre_strains(state, temperature)
             # the bare grating's thermal shift comes from the interrogator's Bragg physics
             fbg = interrogator.read(glass, temperature, self.t0_ns + round(t_s * _NS))
             sample = RobotSample(fbg, t_s, state, temperature, silicone, glass)
