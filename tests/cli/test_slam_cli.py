@@ -129,9 +129,10 @@ def test_runs_on_the_real_sinus_clip(shared_data, tmp_path):
     loader's camera -> camera.json and its SfM poses at index / 30 s -> truth.tum. The folder's
     undistorted_mask.* is skipped as a frame and used as the valid region.
 
-    Measured (640x360 working image): all 35 frames tracked (32 OK, 3 WEAK), 6 keyframes, e_s 2.31 px
-    (input px), ATE 0.0081 SfM units after Sim(3) (MAE 0.0073, max 0.019), where a constant position
-    scores 0.113 (the RMS spread of the SfM positions) and the path is 0.68 long: ~7 % of the spread."""
+    Measured (640x360 working image, high-passed): all 35 frames OK, 5 keyframes, e_s 1.68 px (input
+    px), ATE 0.0124 SfM units after Sim(3) (MAE 0.0109, max 0.025), where a constant position scores
+    0.113 (the RMS spread of the SfM positions) and the path is 0.68 long: ~11 % of the spread (without
+    the high-pass: 32 OK + 3 WEAK, e_s 2.31 px, ATE 0.0081)."""
     root = shared_data / SINUS
     seq = load_sinus_sfm(root)
     seq.camera.save_json(tmp_path / "camera.json")

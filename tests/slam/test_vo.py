@@ -24,7 +24,7 @@ from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform
 from endoar.slam.bundle import bundle_adjust, reprojection_residuals
 from endoar.slam.evaluate import evaluate_trajectory, trajectory_errors
-from endoar.slam.frontend import FeatureTracker, valid_region
+from endoar.slam.frontend import FeatureTracker, highpass, valid_region
 from endoar.slam.vo import (
     TrackingState,
     VisualOdometry,
@@ -359,6 +359,34 @@ def test_feature_klt_recovers_subpixel_shift(textures):
     # nothing survives onto a black frame
     _, ok_black = tr.track(tex, np.zeros_like(tex), pts, valid_region(np.zeros_like(tex), 12, 20))
     assert not ok_black.any()
+
+
+def test_feature_highpass_keeps_klt_on_the_texture_under_a_moving_bloom(textures):
+    """A glaring LED's bloom (additive Gaussian, sigma 40 px, 120 grey levels) moves 18 px while the texture
+    under it moves (3.4, -2.3) px: on the raw images KLT follows the light (measured median error 0.41 px,
+    1.56 px near the bloom, 30 % of the tracks lost); on the high-passed images (sigma 16) it follows the
+    texture (median 0.078 px, 0.24 near the bloom, 3.5 % lost)."""
+    tex = textures[0][:300, :300].astype(np.float32)
+    shift = np.array([3.4, -2.3])
+    moved = cv2.warpAffine(tex, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), (300, 300), flags=cv2.INTER_LINEAR)
+    vv, uu = np.mgrid[:300, :300].astype(np.float32)
+
+    def bloom(cu, cv):
+        return 120.0 * np.exp(-((uu - cu) ** 2 + (vv - cv) ** 2) / (2 * 40.0**2))
+
+    a = np.clip(0.6 * tex + bloom(150, 150), 0, 255).astype(np.uint8)
+    b = np.clip(0.6 * moved + bloom(165, 140), 0, 255).astype(np.uint8)
+    tr = FeatureTracker()
+    median, survived = {}, {}
+    for name, prep in (("raw", lambda g: g), ("highpass", lambda g: highpass(g, 16.0))):
+        pts = tr.detect(prep(a), valid_region(a, 12, 20, None, 250), np.zeros((0, 2)), 200)
+        new, ok = tr.track(prep(a), prep(b), pts, valid_region(b, 12, 20, None, 250))
+        median[name] = float(np.median(np.linalg.norm(new[ok] - pts[ok] - shift, axis=1)))
+        survived[name] = float(ok.mean())
+    assert median["highpass"] < 0.15 and median["raw"] > 3 * median["highpass"]
+    assert survived["highpass"] > 0.9 > survived["raw"]
+    # a constant or smooth offset leaves no trace: the high-pass of a flat image is flat at 128
+    np.testing.assert_array_equal(highpass(np.full((50, 60), 77, np.uint8), 16.0), 128)
 
 
 def test_feature_valid_region_excludes_dark_saturated_and_border():

@@ -127,6 +127,16 @@ def _apply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     return out
 
 
+def _unapply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """The inverse of `_apply_sim3`: a pose in the similarity's target frame back in its source frame."""
+    scale = np.cbrt(np.linalg.det(sim3[:3, :3]))
+    rot = sim3[:3, :3] / scale
+    out = np.eye(4)
+    out[:3, :3] = rot.T @ world_from_camera[:3, :3]
+    out[:3, 3] = rot.T @ (world_from_camera[:3, 3] - sim3[:3, 3]) / scale
+    return out
+
+
 def _vo_covariance(reproj_px: float, inliers: int) -> np.ndarray:
     """Measurement covariance of an anchored VO pose (rotation rad, position mm): grows with e_s, falls with
     the number of inliers (modelled, not fitted to the truth)."""
@@ -143,7 +153,7 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
                           n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 150,
-                          consistency_sigma: float = 4.0, patience_s: float = 3.0,
+                          consistency_sigma: float = 4.0, patience_s: float = 3.0, vo_prior: bool = True,
                           frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
 
@@ -158,6 +168,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         consistency_sigma: the ELM learns from a VO pose only if it lies within this many predicted sigmas of the
             ELM's own prediction (0 = off, the thesis's rule alone); see `patience_s`.
         patience_s: a disagreement lasting longer than this is taken as FBG drift, and the VO is learned again.
+        vo_prior: give the VO the FBG pose (mapped into its current map by the segment's anchor) as the prior
+            it relocalises from after a loss (the camera moves while it is covered or dark).
         frame_hook: called with (frame, poses dict of camera poses by source) per camera frame (mosaics).
     """
     from endoar.robot.continuum import SoftRobot
@@ -199,6 +211,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     anchors: dict[int, np.ndarray] = {}
     pending: dict[int, list] = {}  # segment -> [(vo pose, reference camera position, shifts, trusted)]
     last_slam = nan_pose
+    vo_segment = -1
     elm_updates = 0
     vo_seconds = render_seconds = fusion_seconds = 0.0
     update_s: list[float] = []
@@ -242,8 +255,15 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         fusion_seconds += time.perf_counter() - tf0
         t0 = time.perf_counter()
         frame = scene.render(run.world_from_camera[k], t_s, schedule(t_s), frame_index=k)
+        shifts = shifts_at_frames[k]
+        fbg_ok = bool(np.all(np.isfinite(shifts)))
+        # the FBG pose, in the VO's current map, is the VO's prior for relocalising after a loss
+        prior = None
+        if vo_prior and elm.fitted and fbg_ok and vo_segment in anchors:
+            prior = _unapply_sim3(anchors[vo_segment], elm.predict(shifts).transforms()[0] @ tip_from_camera)
         t1 = time.perf_counter()
-        vf = vo.process(frame.grey, t_s)
+        vf = vo.process(frame.grey, t_s, prior_world_from_camera=prior)
+        vo_segment = vf.segment
         t2 = time.perf_counter()
         render_seconds += t1 - t0
         vo_seconds += t2 - t1
@@ -253,8 +273,6 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         kin_camera = kinematic.state(pressures_at_frames[k]).base_from_tip @ tip_from_camera
         # --- anchor the VO segment into the robot's base frame (kinematics for the first, fusion afterwards)
         camera_pose = None
-        shifts = shifts_at_frames[k]
-        fbg_ok = bool(np.all(np.isfinite(shifts)))
         ok_frame = vf.state is TrackingState.OK and vf.reproj_rms_px <= update_gate_px
         if vf.tracked and vf.segment >= 0:
             if vf.segment in anchors:

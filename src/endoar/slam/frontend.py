@@ -3,6 +3,9 @@
 Tracks live in the *working image* (the input downscaled to at most `VOConfig.max_width` px wide).
 Every track has an integer id; a track that is triangulated becomes the map point with the same id.
 
+* `highpass` -- the grey image minus its Gaussian blur: KLT assumes brightness constancy, and smooth
+  additive light that moves over the texture (a glaring LED's bloom, the tip LEDs' fall-off) would
+  otherwise drag the windows with it.
 * `valid_region` -- where features may live: bright enough (not the black field stop around an
   endoscope's circular image, not a black frame) and away from the border, optionally ANDed with a
   caller's mask.
@@ -20,7 +23,7 @@ import logging
 import cv2
 import numpy as np
 
-__all__ = ["to_gray", "valid_region", "FeatureTracker", "orb_keypoints"]
+__all__ = ["to_gray", "highpass", "valid_region", "FeatureTracker", "orb_keypoints"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +48,13 @@ def to_gray(image) -> np.ndarray:
     if np.issubdtype(img.dtype, np.floating):
         return np.clip(np.nan_to_num(img) * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def highpass(gray: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(H, W) uint8 grey minus its Gaussian blur of `sigma_px`, re-centred at 128 (saturating): structure
+    finer than ~sigma stays, smooth additive light leaves."""
+    blur = cv2.GaussianBlur(gray, (0, 0), float(sigma_px))
+    return cv2.addWeighted(gray, 1.0, blur, -1.0, 128.0)
 
 
 def valid_region(gray: np.ndarray, dark_threshold: int, border_px: int, mask: np.ndarray | None = None,

@@ -6,7 +6,10 @@ fusion rule (eq. 3.18) needs: a pose per frame and the re-projection error e_s o
 Pipeline (per frame, `VisualOdometry.process`):
 
 1. Front end (`frontend`): the image is converted to grey and, if wider than `max_width`, downscaled
-   (INTER_AREA) to the *working image*; Shi-Tomasi corners are tracked by pyramidal KLT with a
+   (INTER_AREA) to the *working image*, then high-passed (minus its Gaussian blur, `highpass_sigma_px`):
+   smooth additive light (a glaring LED's bloom and veil, the tip LEDs' fall-off) otherwise drags KLT
+   windows along with it (measured on the glare twin: the VO drifted by > 100 mm with e_s ~1 px;
+   high-passed it tracks every frame at 0.2-0.9 mm); Shi-Tomasi corners are tracked by pyramidal KLT with a
    forward-backward check and re-detected when their count drops. Tracked pixels are undistorted with
    the `CameraModel` (Brown-Conrady), so all geometry below is ideal-pinhole with the working `K`.
 2. Two-view initialisation: once the median flow between a reference frame and the current one exceeds
@@ -75,7 +78,7 @@ from endoar.errors import DataError, ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform
 from endoar.slam.bundle import bundle_adjust
-from endoar.slam.frontend import FeatureTracker, orb_keypoints, to_gray, valid_region
+from endoar.slam.frontend import FeatureTracker, highpass, orb_keypoints, to_gray, valid_region
 from endoar.slam.map import Keyframe, LocalMap
 
 __all__ = [
@@ -112,7 +115,7 @@ class VOConfig:
     Front end: `max_width` (wider inputs are downscaled), `n_features` (target track count),
     `min_features` (re-detect below), Shi-Tomasi `quality_level` / `min_distance_px`, KLT window / levels,
     forward-backward limit `fb_max_px`, valid region (`dark_threshold` < grey < `bright_threshold`,
-    `border_px` margin). Initialisation: `init_min_parallax_px` (median flow), `init_min_inliers`,
+    `border_px` margin; from the raw image), `highpass_sigma_px` (0 = off). Initialisation: `init_min_parallax_px` (median flow), `init_min_inliers`,
     `init_min_angle_deg` (median triangulation angle), `init_max_frames` (reference age),
     `init_ransac_px`. Tracking: `pnp_threshold_px` (inlier), OK needs >= `ok_min_inliers` and
     e_s <= `ok_max_rms_px`; WEAK >= `weak_min_inliers` and e_s <= `weak_max_rms_px`; else LOST.
@@ -138,11 +141,12 @@ class VOConfig:
     fb_max_px: float = 1.0
     dark_threshold: int = 12
     bright_threshold: int = 250
+    highpass_sigma_px: float = 16.0
     border_px: int = 6
     init_min_parallax_px: float = 12.0
     init_min_inliers: int = 60
     init_min_angle_deg: float = 1.0
-    init_max_frames: int = 60
+    init_max_frames: int = 900
     init_ransac_px: float = 1.0
     pnp_threshold_px: float = 2.0
     pnp_iterations: int = 60
@@ -461,6 +465,7 @@ class VisualOdometry:
         self._since_ref: list = []  # (frame index, ids, uvu) of the frames after it, for back-filling
         self._pose = np.eye(4)  # camera_from_world of the last tracked frame
         self._velocity = np.eye(4)
+        self._lost_at = (0, np.eye(4))
         self._frames_since_kf = 0
         self._kf_tracked = 0
         self._last_kf_uv: dict | None = None
@@ -482,12 +487,17 @@ class VisualOdometry:
         return VOResult(tuple(self._frames), tuple(self._segments), self._n_keyframes, self._n_resets,
                         self._n_relocs, self._seconds)
 
-    def process(self, image, t_s: float) -> VOFrame:
+    def process(self, image, t_s: float, prior_world_from_camera=None) -> VOFrame:
         """Track one frame.
 
         Args:
             image: (H, W) grey or (H, W, 3) BGR image of the camera's image_size (uint8, uint16 or float in [0, 1]).
             t_s: its time, s.
+            prior_world_from_camera: optional (4, 4) pose of this frame from another sensor (e.g. the FBG
+                model), in the current segment's world frame and map units. Used only to relocalise after
+                LOST: the last map views are re-tracked from the keyframe nearest to it, started at the
+                projections under it (the camera may have moved far while it saw nothing). Never scored or
+                returned as the VO's pose; ignored when not finite.
 
         Returns:
             The VOFrame of this frame.
@@ -506,13 +516,20 @@ class VisualOdometry:
         index = len(self._frames)
         cfg = self.config
         valid = valid_region(gray, cfg.dark_threshold, cfg.border_px, self._mask, cfg.bright_threshold)
+        if cfg.highpass_sigma_px > 0:
+            gray = highpass(gray, cfg.highpass_sigma_px)
         if self._prev_gray is not None and len(self._ids):
             uv, ok = self._tracker.track(self._prev_gray, gray, self._uv, valid)
             self._ids, self._uv = self._ids[ok], uv[ok]
         elif self._prev_gray is None:
             self._ids, self._uv = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
         self._undistort()
-        ctx = _Ctx(index, float(t_s), gray, valid)
+        prior = None
+        if prior_world_from_camera is not None:
+            P = np.asarray(prior_world_from_camera, dtype=np.float64)
+            if P.shape == (4, 4) and np.all(np.isfinite(P)):
+                prior = invert_transform(P)
+        ctx = _Ctx(index, float(t_s), gray, valid, prior)
         if self._mode == "track":
             frame = self._step_track(ctx)
         elif self._mode == "lost":
@@ -1076,6 +1093,7 @@ class VisualOdometry:
             logger.info("frame %d: tracking lost (%d inliers)", ctx.index, n_inliers)
         self._mode = "lost"
         self._lost_count = 0
+        self._lost_at = (ctx.index, self._velocity.copy())  # for the constant-velocity guess across the gap
         self._velocity = np.eye(4)
         self._ref, self._since_ref = None, []
         return self._frame(ctx, TrackingState.LOST, None, n_inliers)
@@ -1124,7 +1142,22 @@ class VisualOdometry:
         cfg = self.config
         if not ctx.valid.any():
             return None
-        got = self._retrack_from_keyframe(ctx, self._pose, gate_px=0.15 * max(self.work_size), ransac=True)
+        # Pose guesses, best first: another sensor's pose (from the keyframe nearest to it), the last pose
+        # moved on at the last velocity across the gap (short gaps), the last pose.
+        guesses = []
+        if ctx.prior_camera_from_world is not None:
+            guesses.append((ctx.prior_camera_from_world, True))
+        lost_index, velocity = self._lost_at
+        gap = ctx.index - lost_index + 1
+        if gap <= cfg.relocalise_max_frames * 3 and not np.allclose(velocity, np.eye(4)):
+            guesses.append((_fractional_motion(velocity, float(gap)) @ self._pose, False))
+        guesses.append((self._pose, False))
+        got = None
+        for guess, nearest in guesses:
+            got = self._retrack_from_keyframe(ctx, guess, gate_px=0.15 * max(self.work_size), ransac=True,
+                                              nearest=nearest)
+            if got is not None and got[1].sum() >= cfg.reloc_min_inliers:
+                break
         if got is None:
             return None
         T, inl, rms, ids, uv, uvu = got
@@ -1137,13 +1170,20 @@ class VisualOdometry:
             return None
         return self._accept_relocalisation(ctx, T, inl, rms, ids, uv, uvu)
 
-    def _retrack_from_keyframe(self, ctx, T, gate_px: float | None = None, ransac: bool = False):
-        """KLT from the most recent keyframe image with enough map points in front of pose T, started at
-        their projections under T: sub-pixel correspondences for many points. Tracks that end farther than
-        `gate_px` from the projection are dropped (default 4 PnP thresholds); `ransac`: the pose is found
-        by PnP-RANSAC from T (a stale guess), else refined from it. (T, mask, rms, ids, uv, uvu) or None."""
+    def _retrack_from_keyframe(self, ctx, T, gate_px: float | None = None, ransac: bool = False,
+                               nearest: bool = False):
+        """KLT from the most recent keyframe image with enough map points in front of pose T (`nearest`: the
+        stored keyframe whose camera centre is nearest to T's), started at their projections under T:
+        sub-pixel correspondences for many points. Tracks that end farther than `gate_px` from the projection
+        are dropped (default 4 PnP thresholds); `ransac`: the pose is found by PnP-RANSAC from T (a stale
+        guess), else refined from it. (T, mask, rms, ids, uv, uvu) or None."""
         best = None
-        for kf in reversed(self._map.keyframes):
+        keyframes = list(reversed(self._map.keyframes))
+        if nearest:
+            centre = -T[:3, :3].T @ T[:3, 3]
+            keyframes.sort(key=lambda kf: float(np.linalg.norm(-kf.camera_from_world[:3, :3].T
+                                                                @ kf.camera_from_world[:3, 3] - centre)))
+        for kf in keyframes:
             if kf.gray is None or kf.uv_distorted is None:
                 continue
             has = self._map.has(kf.ids)
@@ -1176,7 +1216,7 @@ class VisualOdometry:
         gate = 4.0 * self.config.pnp_threshold_px if gate_px is None else gate_px
         ok &= np.linalg.norm(p1 - guess, axis=1) < gate
         w, h = self.work_size
-        ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
+        ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         if ok.sum() < self.config.reloc_min_inliers:
             return None
         ids, uv = ids[ok], p1[ok]
@@ -1335,6 +1375,7 @@ class _Ctx:
     t_s: float
     gray: np.ndarray
     valid: np.ndarray
+    prior_camera_from_world: np.ndarray | None = None
 
 
 def _fractional_motion(T: np.ndarray, fraction: float) -> np.ndarray:
