@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform
 from endoar.slam.bundle import bundle_adjust, reprojection_residuals
-from endoar.slam.evaluate import evaluate_trajectory, trajectory_errors
+from endoar.slam.evaluate import align_sim3, evaluate_trajectory, trajectory_errors
 from endoar.slam.frontend import FeatureTracker, highpass, valid_region
 from endoar.slam.vo import (
     TrackingState,
@@ -224,6 +224,37 @@ def test_feature_long_blackout_reinitialises_new_segment(textures, truth):
     np.testing.assert_allclose(res.frames[seg1.first_index].world_from_camera, np.eye(4), atol=1e-12)
     ev = ate(res, truth)  # one Sim(3) per segment
     assert set(ev.scales) == {0, 1} and ev.errors.rmse < 0.1
+
+
+def test_feature_long_blackout_relocalises_from_another_sensors_pose(textures, truth):
+    """The same 40 black frames, but a second sensor (the FBG model in the fusion experiment) gives a pose
+    for every frame with ~0.5 mm / 0.5 deg error, mapped into the VO's map by a Sim(3) fitted on the first
+    50 frames (as a caller anchors the VO): the first frame with content relocalises against the map, same
+    segment and scale, no re-initialisation (without the prior: segment 1 from frame 90). Measured:
+    relocalised at frame 90 (110 inliers), ATE 0.046 mm over the 80 tracked frames, one Sim(3) for all."""
+    rng = np.random.default_rng(4)
+    images = render_sequence(PINHOLE, plane_scene(textures[0]), truth)
+    for i in range(50, 90):
+        images[i] = np.zeros_like(images[i])
+    vo = VisualOdometry(PINHOLE)
+    for i in range(50):
+        vo.process(images[i], i / FPS)
+    vo_pos = np.stack([f.world_from_camera[:3, 3] for f in vo.frames])
+    scale, rot, trans = align_sim3(vo_pos, truth[:50, :3, 3])  # truth ~ scale * rot @ vo + trans
+    for i in range(50, N_FRAMES):
+        noisy = truth[i].copy()
+        noisy[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(0.5) / np.sqrt(3), 3)).as_matrix() @ noisy[:3, :3]
+        noisy[:3, 3] += rng.normal(0, 0.5 / np.sqrt(3), 3)
+        prior = np.eye(4)
+        prior[:3, :3] = rot.T @ noisy[:3, :3]
+        prior[:3, 3] = rot.T @ (noisy[:3, 3] - trans) / scale
+        vo.process(images[i], i / FPS, prior_world_from_camera=prior)
+    res = vo.result()
+    assert all(f.state is TrackingState.LOST for f in res.frames[50:90])
+    assert all(f.tracked for f in res.frames[90:]), "relocalised on the first frame with content"
+    assert res.n_resets == 0 and res.n_relocalisations == 1 and set(res.segment_ids) == {0}
+    ev = ate(res, truth)
+    assert ev.n_scored == N_FRAMES - 40 and ev.errors.rmse < 0.1
 
 
 def test_feature_metric_scale_from_initial_baseline(textures, truth):

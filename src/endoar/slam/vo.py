@@ -1208,8 +1208,11 @@ class VisualOdometry:
         p1, st, _ = cv2.calcOpticalFlowPyrLK(kf.gray, ctx.gray, p0, p1, winSize=trk.win, maxLevel=trk.levels,
                                              criteria=trk._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                              minEigThreshold=1e-3)
-        p0b, st_b, _ = cv2.calcOpticalFlowPyrLK(ctx.gray, kf.gray, p1, None, winSize=trk.win, maxLevel=trk.levels,
-                                                criteria=trk._criteria, minEigThreshold=1e-3)
+        # backward from the forward result, started where the keyframe saw the point (as `_search_map`): a
+        # consistency check, not a second search across the whole displacement
+        p0b, st_b, _ = cv2.calcOpticalFlowPyrLK(ctx.gray, kf.gray, p1, p0.copy(), winSize=trk.win, maxLevel=trk.levels,
+                                                criteria=trk._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                minEigThreshold=1e-3)
         fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
         p1 = p1.reshape(-1, 2).astype(np.float64)
         ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < trk.fb_max_px)
