@@ -86,3 +86,42 @@ def test_filter_rejects_outliers_and_grows_uncertain_without_data():
     later = f.predict(int(t[199] * 1e9))
     assert later.position_std_mm > 2 * before  # no measurement for 0.5 s: confidence decays, visibly
     assert rotation_angle(later.world_from_tip[:3, :3] @ truth[199][:3, :3].T) < 0.05
+
+
+def test_filter_learns_the_fbg_offset_while_the_camera_sees_and_holds_it_when_blind():
+    """Camera (30 Hz, unbiased) and FBG model (100 Hz, offset by 3 mm and 2 deg: the base moved) for 4 s, then the
+    FBG alone for 2 s. The filter estimates the offset from the camera and, when the camera is gone, carries on
+    with the FBG pose corrected by it: measured error at the end 0.38 mm (the raw FBG pose: 3.0 mm), offset
+    estimated to 0.06 mm / < 0.01 deg; the offset's uncertainty grows while blind. Without the camera the
+    offset stays near its prior (measured 0.05 mm) and the pose follows the FBG."""
+    rng = np.random.default_rng(7)
+    dt, n = 0.01, 600
+    t, truth = _trajectory(n, dt)
+    offset = make_transform(Rotation.from_rotvec([0.0, 0.0, np.radians(2.0)]).as_matrix(), [2.0, -2.0, 1.0])
+    cov_cam = np.diag([np.radians(0.2) ** 2] * 3 + [0.2**2] * 3)
+    cov_fbg = np.diag([np.radians(0.3) ** 2] * 3 + [0.3**2] * 3)
+    f = PoseFilter(accel_noise_mm_s2=60.0, angular_accel_noise_rad_s2=1.0)
+    for k in range(n):
+        fbg = truth[k].copy()
+        fbg[:3, :3] = offset[:3, :3] @ fbg[:3, :3]
+        fbg[:3, 3] += offset[:3, 3] + rng.normal(0, 0.3, 3)
+        f.update(int(t[k] * 1e9), fbg, cov_fbg, biased=True)
+        if k < 400 and k % 3 == 0:
+            cam = truth[k].copy()
+            cam[:3, 3] += rng.normal(0, 0.2, 3)
+            f.update(int(t[k] * 1e9), cam, cov_cam)
+        if k == 399:
+            std_seeing = np.sqrt(np.diag(f._cov)[15:18]).mean()
+    out = f.output()
+    assert np.linalg.norm(out.world_from_tip[:3, 3] - truth[-1][:3, 3]) < 0.5
+    assert np.linalg.norm(f.bias[:3, 3] - offset[:3, 3]) < 0.3
+    assert rotation_angle(f.bias[:3, :3] @ offset[:3, :3].T) < np.radians(0.3)
+    assert np.sqrt(np.diag(f._cov)[15:18]).mean() > std_seeing
+    # without the camera the offset is unobservable: it stays near its prior (identity), the pose follows the FBG
+    g = PoseFilter(accel_noise_mm_s2=60.0, angular_accel_noise_rad_s2=1.0)
+    for k in range(100):
+        fbg = truth[k].copy()
+        fbg[:3, 3] += offset[:3, 3]
+        g.update(int(t[k] * 1e9), fbg, cov_fbg, biased=True)
+    assert np.linalg.norm(g.bias[:3, 3]) < 0.2
+    assert np.linalg.norm(g.output().world_from_tip[:3, 3] - truth[99][:3, 3] - offset[:3, 3]) < 0.3

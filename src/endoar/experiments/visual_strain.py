@@ -3,7 +3,10 @@
 One run: the robot follows the spiral (sweep) path; the tip camera films the LEGO-like tabletop under the scenario's
 disturbances; the monocular VO tracks it; the ELM is initialised on the first 450 VO poses (not on ground truth)
 and updated only while the VO is trustworthy (e_s <= 1.4 px and tracking OK), frozen otherwise; the thesis's gate
-(eq. 3.18, sign fixed, SLERP) and an SE(3) error-state Kalman filter fuse VO and FBG poses. Every source is scored
+(eq. 3.18, sign fixed, SLERP) and an SE(3) error-state Kalman filter fuse VO and FBG poses (the filter estimates
+the FBG model's slowly drifting offset while the VO sees, e.g. when the robot's base moves, which no strain
+sensor can feel, and holds it while the VO is blind). After a loss the VO relocalises from the FBG pose, mapped
+into its map by the segment's anchor. Every source is scored
 against the twin's truth after a Sim(3) alignment (Umeyama, eq. 3.19) of its whole trajectory, at the camera frames.
 
 Metric scale and frame of the VO: from the robot's kinematics, as a real system would have it: the constant-
@@ -247,7 +250,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
                 cam_pose, w_at_frame, e_prev = last_camera
                 z_c = z_w @ invert_transform(w_at_frame) @ cam_pose
             fused_j = gate(t_ns_j, z_c, e_prev, z_w, float(pred.position_std_mm[0]))
-            filt.update(t_ns_j, z_w, _elm_covariance(pred.position_std_mm[0], pred.orientation_std_deg[0]))
+            filt.update(t_ns_j, z_w, _elm_covariance(pred.position_std_mm[0], pred.orientation_std_deg[0]), biased=True)
             out_j = filt.output()
             fused_stream[j] = fused_j.world_from_tip
             stream_source[j] = fused_j.source
@@ -372,7 +375,19 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         "render_fps": float(m / render_seconds) if render_seconds else float("nan"),
         "elm_update_ms": float(np.median(update_s) * 1e3) if update_s else float("nan"),
     }
+    vo_result = vo.result()
+    live = np.isin(states.astype(str), ("OK", "WEAK"))
+    vo_summary = {
+        "tracked_fraction": vo_result.tracked_fraction,  # offline: frames before the initialisation back-filled
+        "live_tracked_fraction": float(live.mean()),  # at frame time, as the fusion saw it
+        "first_live_pose_s": float(frame_t_s[np.argmax(live)]) if live.any() else float("nan"),
+        "relocalisations": int(vo_result.n_relocalisations),
+        "resets": int(vo_result.n_resets),
+        "keyframes": int(vo_result.n_keyframes),
+        "reproj_rms_px": vo_result.reproj_rms_px,
+    }
     return FusionRun(scenario, frame_t_s, truth, sources, scores | {"init_s": float(frame_t_s[min(start, m - 1)]),
+                     "vo": vo_summary,
                      "fusion_source_counts": counts, "wall_s": time.perf_counter() - t_wall,
                      "vo_resets": int(vo.result().n_resets), "inconsistent_vo_frames": inconsistent_frames},
                      list(schedule.intervals), states, reproj, rates, elm_updates,

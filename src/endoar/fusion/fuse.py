@@ -12,9 +12,14 @@ jumps at both boundaries); we use the convex blend with K_S = 1 / (E_U - E_L), s
 Position is blended linearly; rotation by SLERP on SO(3) (never by averaging quaternion components). A frame with
 no camera pose (tracking lost) counts as e_s = inf.
 
-`PoseFilter` (error-state Kalman filter): nominal state (R, p, angular and linear velocity, world frame), error
-state (dtheta, dp, domega, dv) in R^12 with a constant-velocity model driven by white acceleration; each source is
-a pose measurement with its own 6x6 covariance (rotation vector, rad; position, mm). Innovations outside the
+`PoseFilter` (error-state Kalman filter): nominal state (R, p, angular and linear velocity, world frame) plus the
+offset B = (B_R, b_p) of a *biased* source (the FBG model: it cannot see the robot's base move, and its
+temperature and model drift are slow), error state (dtheta, dp, domega, dv, dbeta_R, dbeta_p) in R^18 with a
+constant-velocity model driven by white acceleration and a random-walk offset. Each source is a pose measurement
+with its own 6x6 covariance (rotation vector, rad; position, mm); an unbiased one (the camera) measures (R, p), a
+biased one measures (B_R R, p + b_p). So while the camera sees, the filter learns the FBG model's current offset,
+and while it does not, the FBG pose carries the pose on with that offset held (its uncertainty growing at the
+random-walk rate); with only the biased source the offset is unobservable and stays at its prior. Innovations outside the
 chi-square gate (6 dof, 99.9 % by default) are rejected and counted; the output carries its covariance, so a
 caller sees a confidence that decays while no measurement arrives (never a silently stale pose).
 """
@@ -153,14 +158,27 @@ class PoseFilter:
     initial_position_std_mm: float = 5.0
     initial_rotation_std_rad: float = 0.1
     initial_velocity_std_mm_s: float = 20.0
+    bias_noise_mm_sqrt_s: float = 0.5
+    bias_noise_rad_sqrt_s: float = 0.01
+    initial_bias_std_mm: float = 1.0
+    initial_bias_std_rad: float = 0.01
     rejected: int = 0
     accepted: int = 0
     _rot: np.ndarray | None = field(default=None, repr=False)
     _pos: np.ndarray = field(default_factory=lambda: np.zeros(3), repr=False)
     _omega: np.ndarray = field(default_factory=lambda: np.zeros(3), repr=False)
     _vel: np.ndarray = field(default_factory=lambda: np.zeros(3), repr=False)
-    _cov: np.ndarray = field(default_factory=lambda: np.eye(12), repr=False)
+    _bias_rot: np.ndarray = field(default_factory=lambda: np.eye(3), repr=False)
+    _bias_pos: np.ndarray = field(default_factory=lambda: np.zeros(3), repr=False)
+    _cov: np.ndarray = field(default_factory=lambda: np.eye(18), repr=False)
     _t_ns: int | None = field(default=None, repr=False)
+
+    @property
+    def bias(self) -> np.ndarray:
+        """(4, 4) the biased source's current offset: its pose = bias_rot R, p + bias_pos (identity before any)."""
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = self._bias_rot, self._bias_pos
+        return out
 
     @property
     def initialised(self) -> bool:
@@ -173,14 +191,18 @@ class PoseFilter:
     def reset(self) -> None:
         self._rot, self._t_ns = None, None
         self._omega, self._vel = np.zeros(3), np.zeros(3)
+        self._bias_rot, self._bias_pos = np.eye(3), np.zeros(3)
 
     def _initialise(self, t_ns: int, pose: np.ndarray, cov: np.ndarray) -> None:
         self._rot, self._pos = pose[:3, :3].copy(), pose[:3, 3].copy()
         self._omega, self._vel = np.zeros(3), np.zeros(3)
-        p = np.zeros((12, 12))
+        self._bias_rot, self._bias_pos = np.eye(3), np.zeros(3)
+        p = np.zeros((18, 18))
         p[:6, :6] = cov
         p[6:9, 6:9] = np.eye(3) * (self.initial_rotation_std_rad * 5) ** 2
-        p[9:, 9:] = np.eye(3) * self.initial_velocity_std_mm_s**2
+        p[9:12, 9:12] = np.eye(3) * self.initial_velocity_std_mm_s**2
+        p[12:15, 12:15] = np.eye(3) * self.initial_bias_std_rad**2
+        p[15:18, 15:18] = np.eye(3) * self.initial_bias_std_mm**2
         self._cov = p
         self._t_ns = int(t_ns)
 
@@ -192,10 +214,12 @@ class PoseFilter:
         if dt > 0:
             self._rot = _so3_exp(self._omega * dt) @ self._rot
             self._pos = self._pos + self._vel * dt
-            f = np.eye(12)
+            f = np.eye(18)
             f[0:3, 6:9] = np.eye(3) * dt
             f[3:6, 9:12] = np.eye(3) * dt
-            q = np.zeros((12, 12))
+            q = np.zeros((18, 18))
+            q[12:15, 12:15] = np.eye(3) * self.bias_noise_rad_sqrt_s**2 * dt
+            q[15:18, 15:18] = np.eye(3) * self.bias_noise_mm_sqrt_s**2 * dt
             qa, qw = self.accel_noise_mm_s2**2, self.angular_accel_noise_rad_s2**2
             # discrete white-acceleration (piecewise) noise for [angle, omega] and [pos, vel]
             for (i0, i1), qq in (((0, 6), qw), ((3, 9), qa)):
@@ -215,9 +239,10 @@ class PoseFilter:
         pose[:3, :3], pose[:3, 3] = self._rot, self._pos
         return FilterOutput(self._t_ns, pose, self._cov[:6, :6].copy())
 
-    def update(self, t_ns: int, pose, covariance) -> FilterOutput:
+    def update(self, t_ns: int, pose, covariance, biased: bool = False) -> FilterOutput:
         """Fuse one pose measurement (4, 4) with its (6, 6) covariance (rotation vector rad, position mm), world frame
-        (rotation error applied on the left: R_true = exp(dtheta) R)."""
+        (rotation error applied on the left: R_true = exp(dtheta) R). `biased`: the source sees the pose through
+        the slowly drifting offset the filter estimates (the FBG model), else it sees the pose itself (the camera)."""
         z = check_transform(pose, "pose")
         r_cov = np.asarray(covariance, dtype=np.float64)
         if r_cov.shape != (6, 6) or not np.all(np.isfinite(r_cov)):
@@ -227,9 +252,15 @@ class PoseFilter:
             self.accepted += 1
             return FilterOutput(int(t_ns), z.copy(), r_cov.copy(), True, 0.0)
         self.predict(t_ns)
-        innovation = np.concatenate([_so3_log(z[:3, :3] @ self._rot.T), z[:3, 3] - self._pos])
-        h = np.zeros((6, 12))
+        h = np.zeros((6, 18))
         h[:, :6] = np.eye(6)
+        if biased:  # z_R = B_R R, z_p = p + b_p; left errors: exp(dbeta) B exp(dtheta) R = exp(dbeta + B dtheta) B R
+            innovation = np.concatenate([_so3_log(z[:3, :3] @ (self._bias_rot @ self._rot).T),
+                                         z[:3, 3] - self._pos - self._bias_pos])
+            h[0:3, 0:3] = self._bias_rot
+            h[:, 12:18] = np.eye(6)
+        else:
+            innovation = np.concatenate([_so3_log(z[:3, :3] @ self._rot.T), z[:3, 3] - self._pos])
         s = h @ self._cov @ h.T + r_cov
         nis = float(innovation @ np.linalg.solve(s, innovation))
         if nis > self.gate_threshold:
@@ -242,7 +273,9 @@ class PoseFilter:
         self._pos = self._pos + dx[3:6]
         self._omega = self._omega + dx[6:9]
         self._vel = self._vel + dx[9:12]
-        ikh = np.eye(12) - gain @ h
+        self._bias_rot = _so3_exp(dx[12:15]) @ self._bias_rot
+        self._bias_pos = self._bias_pos + dx[15:18]
+        ikh = np.eye(18) - gain @ h
         self._cov = ikh @ self._cov @ ikh.T + gain @ r_cov @ gain.T  # Joseph form
         self._cov = 0.5 * (self._cov + self._cov.T)
         self.accepted += 1

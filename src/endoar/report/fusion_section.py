@@ -95,6 +95,7 @@ def run_json(run, duration_s: float) -> dict:
         "init_s": run.scores.get("init_s"),
         "fusion_source_counts": run.fusion_sources,
         "vo_resets": run.scores.get("vo_resets"),
+        "vo": run.scores.get("vo"),
         "inconsistent_vo_frames": run.scores.get("inconsistent_vo_frames"),
         "elm_updates": run.elm_updates,
         "vo_state_counts": {s: int(np.sum(run.vo_states == s)) for s in ("OK", "WEAK", "LOST", "INIT")},
