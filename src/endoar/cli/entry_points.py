@@ -87,6 +87,12 @@ def _register_subapps() -> None:
         app.add_typer(slam.app, name="slam")
     except ImportError as exc:  # pragma: no cover - only while a layer is missing
         logger.debug("slam commands unavailable: %s", exc)
+    try:  # patient plan bundles (volume, structures, markups)
+        from endoar.cli import plan
+
+        app.add_typer(plan.app, name="plan")
+    except ImportError as exc:  # pragma: no cover - only while a layer is missing
+        logger.debug("plan commands unavailable: %s", exc)
     try:  # the browser UI (its FastAPI / uvicorn imports stay inside the command)
         from endoar.cli import serve
 

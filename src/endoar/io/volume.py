@@ -208,17 +208,21 @@ def _image_from_volume(volume: Volume):
     return image
 
 
-def _read_file(path: Path) -> Volume:
+def _read_image(path: Path, what: str = "image"):
+    """(SimpleITK image, {metadata key: value}) of one file; DataError naming the file if it cannot be read."""
     sitk = _sitk()
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:
         image = reader.Execute()
     except RuntimeError as exc:
-        raise DataError(f"{path}: cannot read image ({_first_line(exc)})") from None
-    modality = None
-    if "modality" in reader.GetMetaDataKeys():
-        modality = reader.GetMetaData("modality").strip() or None
+        raise DataError(f"{path}: cannot read {what} ({_first_line(exc)})") from None
+    return image, {k: reader.GetMetaData(k) for k in reader.GetMetaDataKeys()}
+
+
+def _read_file(path: Path) -> Volume:
+    image, meta = _read_image(path)
+    modality = meta.get("modality", "").strip() or None
     return _volume_from_image(image, modality, str(path))
 
 
