@@ -181,3 +181,88 @@ def test_bad_inputs_exit_2_with_one_stderr_line(tmp_path):
         assert code == 2, (args, stderr)
         assert stdout == ""
         assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+
+
+def _write_ct_slices(folder, positions_z_mm, shape=(6, 5)) -> None:
+    """A minimal axial CT series with pydicom: one uint16 slice per z position (LPS), 1 mm pixels."""
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    folder.mkdir(parents=True, exist_ok=True)
+    series_uid, ct = generate_uid(), "1.2.840.10008.5.1.4.1.1.2"
+    for n, z in enumerate(positions_z_mm):
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = ct
+        meta.MediaStorageSOPInstanceUID = generate_uid()
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds = FileDataset(None, {}, file_meta=meta, preamble=b"\0" * 128)
+        ds.SOPClassUID, ds.SOPInstanceUID = ct, meta.MediaStorageSOPInstanceUID
+        ds.StudyInstanceUID, ds.SeriesInstanceUID, ds.Modality = generate_uid(), series_uid, "CT"
+        ds.InstanceNumber = n + 1
+        ds.ImagePositionPatient = ["0", "0", f"{z:g}"]
+        ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
+        ds.PixelSpacing = ["1", "1"]
+        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+        ds.Rows, ds.Columns = shape
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+        ds.PixelData = np.zeros(shape, np.uint16).tobytes()
+        ds.save_as(folder / f"s{n}.dcm", enforce_file_format=True)
+
+
+def _label_map(shape=(4, 5, 6), affine=None):
+    labels = np.zeros(shape, np.uint8)
+    labels[1:3, 1:4, 1:5] = 1
+    return Volume(labels, np.eye(4) if affine is None else affine)
+
+
+def test_import_refuses_a_label_map_off_the_volume_grid(tmp_path):
+    vol = write_nrrd(Volume(np.zeros((4, 5, 6), np.int16), np.eye(4)), tmp_path / "ct.nrrd")
+    close = np.eye(4)
+    close[:3, 3] = 2e-4  # within 1e-3 mm: the same grid
+    ok = write_nrrd(_label_map(affine=close), tmp_path / "ok.nrrd")
+    code, stdout, stderr = run_cli("plan", "import", "--volume", vol, "--segmentation", ok, "--out",
+                                   tmp_path / "b", "--json")
+    assert code == 0, stderr
+    assert [s["name"] for s in json.loads(stdout)["structures"]] == ["label_1"]
+    shifted, scaled, turned = np.eye(4), np.diag([1.0, 1.01, 1.0, 1.0]), np.eye(4)
+    shifted[:3, 3] = [0.0, 0.0, 0.5]
+    a = 1e-4  # rad: a 0.1 mrad rotation about z
+    turned[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    cases = {
+        "shape": _label_map(shape=(4, 5, 7)),
+        "origin": _label_map(affine=shifted),
+        "spacing": _label_map(affine=scaled),
+        "direction": _label_map(affine=turned),
+    }
+    for what, label_map in cases.items():
+        seg = write_nrrd(label_map, tmp_path / f"seg_{what}.nrrd")
+        code, stdout, stderr = run_cli("plan", "import", "--volume", vol, "--segmentation", seg, "--out",
+                                       tmp_path / f"out_{what}", "--json")
+        assert code == 2, (what, stderr)
+        assert stdout == ""
+        assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+        assert f"seg_{what}.nrrd" in stderr and "ct.nrrd" in stderr and what in stderr, stderr
+        assert not (tmp_path / f"out_{what}" / "plan.json").exists()
+
+
+def test_import_bad_markups_frame_and_dicom_gap_exit_2_with_one_stderr_line(tmp_path):
+    pytest.importorskip("pydicom")
+    vol = write_nrrd(Volume(np.zeros((4, 5, 6), np.int16), np.eye(4)), tmp_path / "v.nrrd")
+    ijk = tmp_path / "ijk.mrk.json"
+    ijk.write_text(json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "IJK",
+                                            "controlPoints": [{"label": "F-1", "position": [1.0, 2.0, 3.0]}]}]}))
+    _write_ct_slices(tmp_path / "gap", [0.0, 1.0, 2.0, 4.0, 5.0])  # the slice at z = 3 mm is missing
+    cases = {
+        "unknown coordinate system 'IJK'": ["--volume", vol, "--markups", ijk],
+        "missing slice": ["--volume", tmp_path / "gap"],
+    }
+    for message, args in cases.items():
+        code, stdout, stderr = run_cli("plan", "import", *args, "--out", tmp_path / "out", "--json")
+        assert code == 2, (args, stderr)
+        assert stdout == ""
+        assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+        assert message in stderr, stderr
+    _write_ct_slices(tmp_path / "whole", [0.0, 1.0, 2.0, 3.0])  # the same writer without a gap imports
+    code, stdout, stderr = run_cli("plan", "import", "--volume", tmp_path / "whole", "--out", tmp_path / "b", "--json")
+    assert code == 0, stderr
+    assert json.loads(stdout)["volume"]["shape"] == [4, 6, 5]

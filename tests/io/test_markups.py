@@ -112,6 +112,38 @@ def test_feature_slicer_json_reads_to_lps(tmp_path, system, points):
     assert m.n_skipped == 1  # the undefined F-2 is skipped, not read as (0, 0, 0)
 
 
+# the minimal example of Slicer's markups JSON documentation (markups-schema-v1.0.0), coordinateSystem set to RAS and a
+# first point at R 10 mm, A 20 mm, S 30 mm added before the documented ones
+SLICER_SCHEMA_EXAMPLE_RAS = """{
+    "@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.0.json#",
+    "markups": [
+        {
+            "type": "Fiducial",
+            "coordinateSystem": "RAS",
+            "controlPoints": [
+                { "label": "R10", "position": [10.0, 20.0, 30.0] },
+                { "label": "F-1", "position": [-53.388409961685827, -73.33572796934868, 0.0] },
+                { "label": "F-2", "position": [49.8682950191571, -88.58955938697324, 0.0] },
+                { "label": "F-3", "position": [-25.22749042145594, 59.255268199233726, 0.0] }
+            ]
+        }
+    ]
+}
+"""
+
+
+def test_feature_slicer_schema_example_ras_point_at_r10_is_at_l_minus_10(tmp_path):
+    path = tmp_path / "example.mrk.json"
+    path.write_text(SLICER_SCHEMA_EXAMPLE_RAS)
+    (m,) = read_markups(path)
+    assert m.kind == "points" and m.labels == ("R10", "F-1", "F-2", "F-3")
+    # a point at R 10 mm is at L -10 mm; A 20 mm is P -20 mm; S unchanged
+    np.testing.assert_array_equal(m.points_lps_mm[0], [-10.0, -20.0, 30.0])
+    np.testing.assert_array_equal(m.points_lps_mm[1:], [[53.388409961685827, 73.33572796934868, 0.0],
+                                                        [-49.8682950191571, 88.58955938697324, 0.0],
+                                                        [25.22749042145594, -59.255268199233726, 0.0]])
+
+
 def test_feature_fcsv_411_ras_reads_to_lps(tmp_path):
     path = tmp_path / "pts.fcsv"
     path.write_text(FCSV_411_RAS)

@@ -330,7 +330,21 @@ def test_exception_empty_and_unreadable_folders_and_missing_files(tmp_path):
         read_volume(tmp_path / "ct.mha")
 
 
-def test_exception_single_slice_is_not_a_volume(tmp_path):
-    write_dicom_series(tmp_path / "ct", drop_slices=tuple(range(1, 10)))
-    with pytest.raises(DataError, match="single DICOM slice"):
-        read_volume(tmp_path / "ct")
+def test_feature_single_slice_is_a_one_slice_volume(tmp_path, caplog):
+    write_dicom_series(tmp_path / "ct", drop_slices=tuple(range(1, 10)))  # SliceThickness 1.5, no SpacingBetween
+    vol = read_volume(tmp_path / "ct")
+    assert vol.shape == (1,) + SHAPE_KJI[1:]
+    np.testing.assert_allclose(vol.lps_from_ijk, analytic_lps_from_ijk(), atol=1e-6)
+    np.testing.assert_array_equal(vol.voxels, hu_voxels()[:1])
+    path = next((tmp_path / "ct").iterdir())
+    ds = pydicom.dcmread(path)
+    ds.SpacingBetweenSlices = "2.5"  # preferred over SliceThickness
+    ds.save_as(path)
+    assert read_volume(tmp_path / "ct").spacing_mm[2] == pytest.approx(2.5, abs=1e-12)
+    del ds.SpacingBetweenSlices, ds.SliceThickness
+    ds.save_as(path)
+    with caplog.at_level("WARNING", logger="endoar.io.volume"):
+        vol = read_volume(tmp_path / "ct")
+    assert vol.spacing_mm[2] == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(vol.lps_from_ijk[:3, :2], analytic_lps_from_ijk()[:3, :2], atol=1e-6)
+    assert "single DICOM slice without SpacingBetweenSlices or SliceThickness" in caplog.text

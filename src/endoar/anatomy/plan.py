@@ -339,6 +339,32 @@ def plan_summary(plan: Plan) -> dict:
 # ------------------------------------------------------------------------------------------------------- import
 
 
+#: how far a label map's grid may be from the volume's: origin and spacing (mm), direction cosines (unitless)
+GRID_ATOL_MM = 1e-3
+GRID_DIRECTION_ATOL = 1e-6
+
+
+def _check_same_grid(label_map: LabelMap, label_path, volume: Volume, volume_path) -> None:
+    """DataError naming both files unless the label map has the volume's shape and `lps_from_ijk` (to
+    `GRID_ATOL_MM` in origin and spacing, `GRID_DIRECTION_ATOL` in direction)."""
+    seg = label_map.volume
+    problem = None
+    if seg.shape != volume.shape:
+        problem = f"shape (K, J, I) {list(seg.shape)} vs {list(volume.shape)}"
+    elif np.max(np.abs(seg.origin_lps_mm - volume.origin_lps_mm)) > GRID_ATOL_MM:
+        problem = (f"origin LPS {np.round(seg.origin_lps_mm, 4).tolist()} vs "
+                   f"{np.round(volume.origin_lps_mm, 4).tolist()} mm")
+    elif np.max(np.abs(seg.spacing_mm - volume.spacing_mm)) > GRID_ATOL_MM:
+        problem = (f"spacing (i, j, k) {np.round(seg.spacing_mm, 4).tolist()} vs "
+                   f"{np.round(volume.spacing_mm, 4).tolist()} mm")
+    elif np.max(np.abs(seg.direction_lps - volume.direction_lps)) > GRID_DIRECTION_ATOL:
+        diff = float(np.max(np.abs(seg.direction_lps - volume.direction_lps)))
+        problem = f"direction cosines differ by up to {diff:.3g}"
+    if problem is not None:
+        raise DataError(f"{label_path}: label map geometry does not match the volume {volume_path}: {problem} "
+                        "(resample the segmentation onto the volume's grid)")
+
+
 def import_plan(out, volume_path, segmentations: Sequence = (), meshes: Sequence = (),
                 mesh_frame: MeshFrame = "LPS", markups: Sequence = ()) -> Plan:
     """Make a bundle in `out` from the user's files and read it back.
@@ -346,14 +372,21 @@ def import_plan(out, volume_path, segmentations: Sequence = (), meshes: Sequence
     Args:
         out: the bundle folder to write.
         volume_path: DICOM folder / `.dcm` / NIfTI / NRRD (`endoar.io.volume.read_volume`).
-        segmentations: label maps / `.seg.nrrd` files: one structure per label / segment.
+        segmentations: label maps / `.seg.nrrd` files: one structure per label / segment. Each must lie on the
+            volume's grid (same shape and `lps_from_ijk`, tolerances `GRID_ATOL_MM` / `GRID_DIRECTION_ATOL`).
         meshes: STL / OBJ / PLY surfaces, in `mesh_frame` ("LPS", "RAS" or "auto"; see `read_mesh_structure`).
         markups: `.mrk.json` / `.fcsv` files, sorted by `split_markups`.
+
+    Raises:
+        DataError: an unreadable input, or a label map whose shape or geometry differs from the volume's (naming
+            both files).
     """
     volume = read_volume(volume_path)
     structures: list[Structure] = []
     for path in segmentations:
-        structures.extend(structures_from_label_map(read_label_map(path)))
+        label_map = read_label_map(path)
+        _check_same_grid(label_map, path, volume, volume_path)
+        structures.extend(structures_from_label_map(label_map))
     for path in meshes:
         structures.append(read_mesh_structure(path, frame=mesh_frame))
     items: list[Markup] = []

@@ -21,8 +21,11 @@ Frames and layout:
     - The one LPS <-> RAS conversion of endoar is `lps_from_ras()` / `ras_from_lps()` here (diag(-1, -1, 1, 1));
       NIfTI affines are RAS, DICOM and NRRD (left-posterior-superior) are LPS.
 
-Limits: multi-frame (enhanced) DICOM, single-slice series, and DICOM with gantry tilt (positions off the normal) are
-refused; 4D / vector volumes are refused.
+A series of one slice is a volume of K = 1: its spacing along the normal is SpacingBetweenSlices (0018,0088), else
+SliceThickness (0018,0050), else 1.0 mm with a logged warning (it only scales k, which has one index, 0).
+
+Limits: multi-frame (enhanced) DICOM and DICOM with gantry tilt (positions off the normal) are refused; 4D / vector
+volumes are refused.
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ _LPS_FROM_RAS.flags.writeable = False
 SLICE_STEP_RTOL = 0.01
 #: tolerance on direction cosines being the same across slices
 ORIENTATION_ATOL = 1e-4
+#: slice spacing of a single-slice series that has neither SpacingBetweenSlices nor SliceThickness, mm
+SINGLE_SLICE_DEFAULT_MM = 1.0
 
 
 def lps_from_ras() -> np.ndarray:
@@ -303,6 +308,8 @@ class _SliceHeader:
     pixel_spacing_mm: np.ndarray  # (2,) (between rows, between columns) as in DICOM
     modality: str | None
     description: str
+    spacing_between_slices_mm: float | None = None  # (0018,0088), when present and positive
+    slice_thickness_mm: float | None = None  # (0018,0050), when present and positive
 
 
 def _tag(reader, key: str) -> str | None:
@@ -363,7 +370,21 @@ def _slice_header(path: Path) -> _SliceHeader:
         pixel_spacing_mm=spacing,
         modality=_tag(reader, "0008|0060"),
         description=_tag(reader, "0008|103e") or "",
+        spacing_between_slices_mm=_positive(reader, "0018|0088"),
+        slice_thickness_mm=_positive(reader, "0018|0050"),
     )
+
+
+def _positive(reader, key: str) -> float | None:
+    """An optional positive number tag; None when absent, not numeric or not > 0 (only used as a fallback)."""
+    text = _tag(reader, key)
+    if text is None:
+        return None
+    try:
+        value = float(text.split("\\")[0])
+    except ValueError:
+        return None
+    return value if np.isfinite(value) and value > 0 else None
 
 
 def _dicom_files(folder: Path) -> list[Path]:
@@ -398,8 +419,9 @@ def read_dicom_series(folder, series_uid: str | None = None) -> Volume:
 
     Raises:
         DataError: empty/unreadable folder, several series and no `series_uid`, unknown `series_uid`, mixed image
-            sizes / orientations / pixel spacings, multi-frame files, a single slice, duplicate slice positions,
-            positions off the slice normal, missing slices or non-uniform slice spacing.
+            sizes / orientations / pixel spacings, multi-frame files, duplicate slice positions, positions off the
+            slice normal, missing slices or non-uniform slice spacing. A single slice is a volume of one slice (its
+            k spacing as in the module docstring).
     """
     folder = Path(folder)
     _dicom_files(folder)
@@ -427,8 +449,6 @@ def _assemble(folder: Path, headers: list[_SliceHeader]) -> Volume:
     for h in headers:
         if h.frames != 1:
             raise DataError(f"{h.path}: multi-frame DICOM ({h.frames} frames) is not supported")
-    if len(headers) < 2:
-        raise DataError(f"{folder}: a single DICOM slice ({headers[0].path.name}) is not a volume")
     first = headers[0]
     for h in headers[1:]:
         if (h.rows, h.columns) != (first.rows, first.columns):
@@ -454,6 +474,8 @@ def _assemble(folder: Path, headers: list[_SliceHeader]) -> Volume:
     order = np.argsort(along, kind="stable")
     headers = [headers[i] for i in order]
     along = along[order]
+    if len(headers) == 1:
+        return _volume(folder, headers, normal, _single_slice_step(folder, first))
     steps = np.diff(along)
     for n, step in enumerate(steps):
         if step < 1e-6:
@@ -485,12 +507,28 @@ def _assemble(folder: Path, headers: list[_SliceHeader]) -> Volume:
                 f"{folder}: {h.path.name} is offset {np.linalg.norm(in_plane):.4f} mm in-plane from the first slice "
                 "(gantry tilt or sheared series is not supported)"
             )
-    step_mm = float((along[-1] - along[0]) / (len(headers) - 1))
+    return _volume(folder, headers, normal, float((along[-1] - along[0]) / (len(headers) - 1)))
+
+
+def _single_slice_step(folder: Path, h: _SliceHeader) -> float:
+    """Spacing along the normal of a one-slice series: SpacingBetweenSlices, else SliceThickness, else 1 mm."""
+    if h.spacing_between_slices_mm is not None:
+        return h.spacing_between_slices_mm
+    if h.slice_thickness_mm is not None:
+        return h.slice_thickness_mm
+    logger.warning("%s: single DICOM slice without SpacingBetweenSlices or SliceThickness; using %.1f mm along the "
+                   "normal", folder, SINGLE_SLICE_DEFAULT_MM)
+    return SINGLE_SLICE_DEFAULT_MM
+
+
+def _volume(folder: Path, headers: list[_SliceHeader], normal: np.ndarray, step_mm: float) -> Volume:
+    """The `Volume` of checked, sorted slices `headers`, `step_mm` apart along `normal`."""
+    first = headers[0]
     affine = np.eye(4)
     affine[:3, 0] = first.row_cosine * first.pixel_spacing_mm[1]  # i: along a row, spacing between columns
     affine[:3, 1] = first.column_cosine * first.pixel_spacing_mm[0]  # j: down a column, spacing between rows
     affine[:3, 2] = normal * step_mm
-    affine[:3, 3] = origin
+    affine[:3, 3] = first.position_lps_mm
     voxels = _read_pixels(folder, headers)
     modalities = {h.modality for h in headers}
     modality = first.modality if len(modalities) == 1 else None
