@@ -52,7 +52,9 @@ def to_gray(image) -> np.ndarray:
 
 def highpass(gray: np.ndarray, sigma_px: float) -> np.ndarray:
     """(H, W) uint8 grey minus its Gaussian blur of `sigma_px`, re-centred at 128 (saturating): structure
-    finer than ~sigma stays, smooth additive light leaves."""
+    finer than ~sigma stays, smooth additive light leaves. Cost: ~7 ms at 256 x 256 for sigma 16 (the
+    full-size blur; a blur at half or quarter size and upsampled costs 1.5 / 0.25 ms but let the glare twin's VO
+    drift to ~4 mm where this one stays under 1 mm, so it is not used)."""
     blur = cv2.GaussianBlur(gray, (0, 0), float(sigma_px))
     return cv2.addWeighted(gray, 1.0, blur, -1.0, 128.0)
 
