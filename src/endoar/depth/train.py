@@ -29,6 +29,7 @@ Run mechanics (shared with `endoar.depth.style_train`):
 
 from __future__ import annotations
 
+import datetime
 import json
 import logging
 import math
@@ -149,7 +150,8 @@ def dist_context():
         ctx.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         if not dist.is_initialized():
             ctx.backend = "nccl" if torch.cuda.is_available() else "gloo"
-            dist.init_process_group(backend=ctx.backend)
+            # a bounded collective timeout: a rank that dies or stalls ends the run with an error, never a hang
+            dist.init_process_group(backend=ctx.backend, timeout=datetime.timedelta(seconds=120))
             ctx.initialised_here = True
         else:
             ctx.backend = dist.get_backend()
@@ -160,7 +162,10 @@ def dist_context():
         if ctx.initialised_here:
             import torch.distributed as dist
 
-            dist.destroy_process_group()
+            try:  # both ranks reach the teardown together before the group is destroyed
+                dist.barrier()
+            finally:
+                dist.destroy_process_group()
 
 
 class EpochBatches:
