@@ -130,16 +130,6 @@ def _apply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     return out
 
 
-def _unapply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
-    """The inverse of `_apply_sim3`: a pose in the similarity's target frame back in its source frame."""
-    scale = np.cbrt(np.linalg.det(sim3[:3, :3]))
-    rot = sim3[:3, :3] / scale
-    out = np.eye(4)
-    out[:3, :3] = rot.T @ world_from_camera[:3, :3]
-    out[:3, 3] = rot.T @ (world_from_camera[:3, 3] - sim3[:3, 3]) / scale
-    return out
-
-
 def _vo_covariance(reproj_px: float, inliers: int) -> np.ndarray:
     """Measurement covariance of an anchored VO pose (rotation rad, position mm): grows with e_s, falls with
     the number of inliers (modelled, not fitted to the truth)."""
@@ -263,7 +253,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         # the FBG pose, in the VO's current map, is the VO's prior for relocalising after a loss
         prior = None
         if vo_prior and elm.fitted and fbg_ok and vo_segment in anchors:
-            prior = _unapply_sim3(anchors[vo_segment], elm.predict(shifts).transforms()[0] @ tip_from_camera)
+            fbg_camera = elm.predict(shifts).transforms()[0] @ tip_from_camera
+            prior = _apply_sim3(np.linalg.inv(anchors[vo_segment]), fbg_camera)
         t1 = time.perf_counter()
         vf = vo.process(frame.grey, t_s, prior_world_from_camera=prior)
         vo_segment = vf.segment

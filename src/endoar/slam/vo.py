@@ -115,7 +115,8 @@ class VOConfig:
     Front end: `max_width` (wider inputs are downscaled), `n_features` (target track count),
     `min_features` (re-detect below), Shi-Tomasi `quality_level` / `min_distance_px`, KLT window / levels,
     forward-backward limit `fb_max_px`, valid region (`dark_threshold` < grey < `bright_threshold`,
-    `border_px` margin; from the raw image), `highpass_sigma_px` (0 = off). Initialisation: `init_min_parallax_px` (median flow), `init_min_inliers`,
+    `border_px` margin; from the raw image), `highpass_sigma_px` (0 = off). Initialisation:
+    `init_min_parallax_px` (median flow), `init_min_inliers`,
     `init_min_angle_deg` (median triangulation angle), `init_max_frames` (reference age),
     `init_ransac_px`. Tracking: `pnp_threshold_px` (inlier), OK needs >= `ok_min_inliers` and
     e_s <= `ok_max_rms_px`; WEAK >= `weak_min_inliers` and e_s <= `weak_max_rms_px`; else LOST.
@@ -1180,9 +1181,8 @@ class VisualOdometry:
         best = None
         keyframes = list(reversed(self._map.keyframes))
         if nearest:
-            centre = -T[:3, :3].T @ T[:3, 3]
-            keyframes.sort(key=lambda kf: float(np.linalg.norm(-kf.camera_from_world[:3, :3].T
-                                                                @ kf.camera_from_world[:3, 3] - centre)))
+            centre = invert_transform(T)[:3, 3]
+            keyframes.sort(key=lambda kf: float(np.linalg.norm(invert_transform(kf.camera_from_world)[:3, 3] - centre)))
         for kf in keyframes:
             if kf.gray is None or kf.uv_distorted is None:
                 continue
