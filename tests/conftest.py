@@ -26,3 +26,13 @@ def shared_data() -> Path:
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 sys.path.insert(0, str(TESTS_DIR / "registration"))  # shared simulated pointer sessions
+
+
+@pytest.fixture(scope="session")
+def phantom_plan_dir(tmp_path_factory) -> Path:
+    """The twin's phantom (seed 0) exported as a plan bundle at 1 mm voxels (`endoar plan export`), read-only."""
+    from endoar.anatomy.plan import export_phantom_plan
+
+    out = tmp_path_factory.mktemp("phantom_plan") / "plan"
+    export_phantom_plan(out, seed=0, voxel_mm=1.0)
+    return out

@@ -138,3 +138,31 @@ def test_cardinality_tracker_specs(tmp_path):
     for bad in ("igtl://:99", "session.tum", "igtl://h:notaport"):
         with pytest.raises(UserError, match="--tracker"):
             _tracker_source(bad, "Scope")
+
+
+def test_feature_ar_run_on_a_plan_views_and_review_for_slicer(session, capsys, tmp_path, phantom_plan_dir):
+    """The recorded twin session (world = the phantom's model frame = the exported plan's LPS) on its plan:
+    structures drawn, tri-planar views through the tracked tip, review folder with the registration."""
+    from endoar.anatomy.plan import plan_anatomy, read_plan
+    from endoar.io.markups import read_markups
+    from endoar.io.text import read_itk_transform, read_matrix_file
+
+    d, _, _ = session
+    views, review = tmp_path / "views", tmp_path / "review"
+    code = main(_args(d, "--depth", "none", "--plan", str(phantom_plan_dir), "--views", str(views),
+                      "--review", str(review)))
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    data = json.loads(out)
+    v, r = data["views"], data["review"]
+    assert v["updates"] >= 1 and v["tip_outside_volume"] == 0 and (views / "navigation.png").is_file()
+    anatomy = plan_anatomy(read_plan(phantom_plan_dir))
+    assert anatomy.is_inside_lumen(np.array([v["last_tip_lps_mm"]]))[0]
+    (tip,) = read_markups(review / "tip_path.mrk.json")
+    assert len(tip) >= 3 and anatomy.is_inside_lumen(tip.points_lps_mm).all()  # noise-free tracker
+    assert np.allclose(read_itk_transform(review / r["files"]["registration"]),
+                       read_matrix_file(d / "registration.txt"), atol=1e-12)
+    # --views without a plan: exit 2
+    code = main(_args(d, "--depth", "none", "--views", str(tmp_path / "v2")))
+    out, err = capsys.readouterr()
+    assert code == 2 and "--views: needs --plan" in err

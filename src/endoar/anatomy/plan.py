@@ -19,6 +19,9 @@ How markups are sorted when a bundle is made from the user's files (`split_marku
       **fiducials**;
     - "angle" markups are refused.
 
+`plan_anatomy` turns a plan into the `Anatomy` every live view, the twin and guidance run on (its docstring says how
+the airway, targets and paths map).
+
 `read_plan` checks the whole bundle (format, frame, every file present and readable, face and point counts as in
 plan.json) and raises `DataError` naming the problem. `export_phantom_plan` writes endoar's own twin phantom
 (`endoar.anatomy.phantom.make_nasal_phantom`) as a bundle with a synthetic CT (see its docstring for the HU values).
@@ -60,7 +63,9 @@ __all__ = [
     "plan_summary",
     "import_plan",
     "export_phantom_plan",
+    "plan_anatomy",
     "PHANTOM_HU",
+    "TARGET_RADIUS_MM",
 ]
 
 PLAN_FORMAT = "endoar.plan/1"
@@ -489,3 +494,62 @@ def export_phantom_plan(out, seed: int = 0, voxel_mm: float = 0.75, margin_mm: f
                      "seed": int(seed), "voxel_mm": float(voxel_mm), "hu": PHANTOM_HU,
                      "noise_hu": PHANTOM_NOISE_HU, "notes": list(anatomy.notes)})
     return read_plan(out)
+
+
+# ------------------------------------------------------------------------------------------------------ anatomy
+
+#: radius of the sphere that stands for a target point in the live views and guidance, mm
+TARGET_RADIUS_MM = 2.5
+
+
+def _unique_labels(labels: Sequence[str]) -> list[str]:
+    seen: dict[str, int] = {}
+    out = []
+    for lab in labels:
+        n = seen.get(lab, 0)
+        seen[lab] = n + 1
+        out.append(lab if n == 0 else f"{lab}_{n + 1}")
+    return out
+
+
+def plan_anatomy(plan: Plan, airway: str = "airway", target_radius_mm: float = TARGET_RADIUS_MM):
+    """The plan as an `endoar.anatomy.Anatomy` (model frame = the plan's LPS, mm).
+
+    - airway: the structure named `airway` (a solid of air, normals out of it, as the bundle stores it) with its
+      normals flipped into the lumen, as `Anatomy` wants;
+    - structures: every other structure by name;
+    - target: a structure named "target" when the plan has one; otherwise each target point becomes a sphere of
+      `target_radius_mm` named "target" (the first) and "target_<label>" (the others), drawn highlighted and never
+      warned about (`GuidanceMonitor`'s "target" prefix);
+    - landmarks: the fiducials by label (a repeated label gets "_2", "_3", ...);
+    - centreline: the first planned path (the passage the twin flies and the overlay draws as rings); every path is
+      in `centrelines_mm` by name.
+
+    Raises:
+        DataError: no structure named `airway` (the names the plan has are in the message).
+    """
+    from endoar.anatomy.model import Anatomy, ellipsoid_mesh, flipped
+
+    names = [s.name for s in plan.structures]
+    if airway not in names:
+        raise DataError(f"plan{'' if plan.root is None else ' ' + str(plan.root)}: no structure named {airway!r} "
+                        f"(the airway surface the scope sees); it has {names}")
+    if not float(target_radius_mm) > 0:
+        raise DataError(f"target_radius_mm: expected > 0 mm, got {target_radius_mm}")
+    structures = {s.name: s.to_trimesh() for s in plan.structures if s.name != airway}
+    notes = [f"plan bundle {plan.root}" if plan.root is not None else "plan bundle (not from disk)"]
+    if "target" not in structures and len(plan.targets):
+        labels = _unique_labels(plan.targets.labels)
+        radius = np.full(3, float(target_radius_mm))
+        for n, (label, point) in enumerate(zip(labels, np.asarray(plan.targets.points_lps_mm))):
+            structures["target" if n == 0 else f"target_{label}"] = ellipsoid_mesh(point, radius)
+        notes.append(f"targets drawn as {target_radius_mm:g} mm spheres at the planned target points")
+    landmarks = dict(zip(_unique_labels(plan.fiducials.labels), np.asarray(plan.fiducials.points_lps_mm)))
+    centrelines = {m.name: np.asarray(m.points_lps_mm) for m in plan.paths if len(m) >= 2}
+    centreline = next(iter(centrelines.values()), None)
+    if centreline is None:
+        notes.append("no planned path (centreline_mm is None)")
+    name = str(plan.meta.get("anatomy") or (plan.root.name if plan.root is not None else "plan"))
+    return Anatomy(name=name, airway=flipped(plan.structure(airway).to_trimesh()), structures=structures,
+                   landmarks_mm=landmarks, centreline_mm=centreline, centrelines_mm=centrelines, notes=tuple(notes),
+                   meta={"plan": None if plan.root is None else str(plan.root), "volume": plan.volume.source})

@@ -107,12 +107,14 @@ class LiveSession:
         triplanar_period_s: the tri-planar views are recomputed at most this often, s.
         ct_spacing_mm: voxel size of the CT-like volume, mm.
         start_fraction, end_fraction: stretch of the centreline flown, fractions in [0, 1].
+        plan: a read plan bundle (`endoar.anatomy.plan.Plan`): its airway is the scene, its structures, targets
+            and first path are drawn and flown, the tri-planar views cut its volume; `scene` is then ignored.
     """
 
     def __init__(self, scene: str = "nasal", image_size=(256, 256), *, fps: float = 8.0, speed_mm_s: float = 3.0,
                  seed: int = 0, image_format: str = "jpeg", backend: str = "auto", history: int = 64,
                  triplanar_period_s: float = 1.0, ct_spacing_mm: float = 1.0, start_fraction: float = 0.05,
-                 end_fraction: float = 0.6) -> None:
+                 end_fraction: float = 0.6, plan=None) -> None:
         from endoar.twin import TwinScene
         from endoar.twin.trajectories import centreline_flythrough
 
@@ -123,7 +125,14 @@ class LiveSession:
         w, h = (int(v) for v in image_size)
         self.fps = float(fps)
         self.image_format = image_format
-        self.twin = TwinScene.named(scene, seed=seed, image_size=(w, h), backend=backend)
+        self.plan = plan
+        if plan is not None:
+            self.twin = TwinScene.from_plan(plan, seed=seed, image_size=(w, h), backend=backend)
+            if self.twin.anatomy.centreline_mm is None:
+                self.twin.close()
+                raise DataError("plan: no planned path (a curve markup) for the scope to fly")
+        else:
+            self.twin = TwinScene.named(scene, seed=seed, image_size=(w, h), backend=backend)
         self.camera = self.twin.camera
         self.anatomy = self.twin.anatomy
         traj = centreline_flythrough(self.anatomy, speed_mm_s=speed_mm_s, rate_hz=self.fps,
@@ -372,7 +381,7 @@ class LiveSession:
     # ------------------------------------------------------------------ tri-planar
     def triplanar_png(self, force: bool = False) -> dict[str, bytes]:
         """Axial / coronal / sagittal PNGs through the scope tip (recomputed at most every period)."""
-        from endoar.ar.triplanar import ct_volume_from_anatomy, triplanar_views
+        from endoar.ar.triplanar import ct_volume_from_anatomy, ct_volume_from_volume, display_window, triplanar_views
 
         now = time.monotonic()
         with self._lock:
@@ -380,10 +389,15 @@ class LiveSession:
         if cached is not None and not force and now - cached[0] < self.triplanar_period_s:
             return cached[1]
         if self._volume is None:
-            self._volume = ct_volume_from_anatomy(self.anatomy, self._ct_spacing_mm)
+            if self.plan is not None:
+                self._volume = ct_volume_from_volume(self.plan.volume)
+                self._window = display_window(self._volume, self.plan.volume.modality)
+            else:
+                self._volume = ct_volume_from_anatomy(self.anatomy, self._ct_spacing_mm)
+                self._window = display_window(self._volume)
         f = self.latest()
         tip = f.world_from_camera[:3, 3] if f is not None else self.poses[0][:3, 3]
-        views = triplanar_views(self._volume, tip, scale=3)
+        views = triplanar_views(self._volume, tip, scale=3, window_hu=self._window)
         pngs = {}
         for name, img in views.items():
             ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

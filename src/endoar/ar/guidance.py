@@ -147,7 +147,8 @@ class GuidanceMonitor:
         world_from_model: (4, 4) registration of the model into the world (tracker) frame, mm;
             identity by default.
         thresholds: GuidanceThresholds.
-        targets: names that are reported but never warn (default ("target",)).
+        targets: names that are reported but never warn (default ("target",)); a name also covers
+            "<name>_<anything>" (a plan's further targets, `plan_anatomy`).
     """
 
     def __init__(self, structures, world_from_model=None, thresholds: GuidanceThresholds = GuidanceThresholds(),
@@ -190,7 +191,7 @@ class GuidanceMonitor:
             dist = float(d[0])
             if self._inside(name, p_model, cp[0], int(f[0])):
                 dist = -dist
-            critical = name not in self.targets
+            critical = not any(name == t or name.startswith(t + "_") for t in self.targets)
             level = self.thresholds.level(dist) if critical else WarningLevel.OK
             closest_w = self.world_from_model[:3, :3] @ cp[0] + self.world_from_model[:3, 3]
             out.append(StructureDistance(name, dist, closest_w, level, critical))

@@ -13,6 +13,11 @@ edges are exact at the voxel scale; add `noise_hu` for a CT look.
 `CTVolume.hu[i, j, k]` is the voxel whose centre is `origin_mm + spacing_mm * (i, j, k)`: index
 axes follow x (Left), y (Posterior), z (Superior) - `model_from_index` says it as a matrix.
 
+A patient's volume (`endoar.io.volume.Volume`: any voxel order and direction cosines) becomes a
+CTVolume by `ct_volume_from_volume`: re-sampled onto the axis-aligned LPS grid that covers it
+(nearest voxel, so exact, when the direction cosines are a signed permutation - every axial CT
+and the plan bundles endoar writes; trilinear for an oblique acquisition).
+
 Views (radiological convention)
 -------------------------------
 - axial (k fixed, seen from the feet): rows = y (anterior at the top), columns = x (patient's
@@ -40,7 +45,8 @@ from endoar.checks import check_shape
 from endoar.errors import DataError
 from endoar.geometry.transforms import check_transform, invert_transform
 
-__all__ = ["CTVolume", "DEFAULT_HU", "ct_volume_from_anatomy", "triplanar_views", "crosshair_pixels", "VIEW_NAMES"]
+__all__ = ["CTVolume", "DEFAULT_HU", "ct_volume_from_anatomy", "ct_volume_from_volume", "triplanar_views",
+           "crosshair_pixels", "VIEW_NAMES", "MAX_VIEW_VOXELS", "display_window"]
 
 logger = logging.getLogger(__name__)
 
@@ -203,6 +209,63 @@ def ct_volume_from_anatomy(anatomy, spacing_mm: float = 1.0, *, margin_mm: float
         values += np.random.default_rng(seed).normal(0.0, noise_hu, values.shape).astype(np.float32)
     logger.debug("CT volume %s at %.2f mm in %.2f s", tuple(n), spacing_mm, time.perf_counter() - t0)
     return CTVolume(values, lo, np.full(3, float(spacing_mm)), labels, names)
+
+
+#: largest grid `ct_volume_from_volume` builds (float32: 256 MB); a finer volume is re-sampled coarser
+MAX_VIEW_VOXELS = 64_000_000
+
+
+def ct_volume_from_volume(volume, spacing_mm: float | None = None, max_voxels: int = MAX_VIEW_VOXELS) -> CTVolume:
+    """A patient volume on an axis-aligned LPS grid, for the tri-planar views (module docstring).
+
+    Args:
+        volume: `endoar.io.volume.Volume` (voxels (K, J, I), `lps_from_ijk`), e.g. `Plan.volume`.
+        spacing_mm: isotropic output voxel, mm (default: the volume's finest spacing), made coarser when the grid
+            would exceed `max_voxels`.
+        max_voxels: memory bound of the output grid.
+
+    Returns:
+        CTVolume (origin = the centre of the grid's first voxel, LPS mm; no labels); voxels outside the
+        source volume hold its minimum intensity.
+    """
+    if int(max_voxels) < 8:
+        raise DataError(f"max_voxels: expected >= 8, got {max_voxels}")
+    a = np.asarray(volume.lps_from_ijk, dtype=np.float64)
+    vox = np.asarray(volume.voxels)
+    if vox.ndim != 3 or vox.size == 0:
+        raise DataError(f"volume: expected a non-empty 3-D volume, got shape {vox.shape}")
+    nk, nj, ni = vox.shape
+    corners = np.array([[i, j, k, 1.0] for i in (0, ni - 1) for j in (0, nj - 1) for k in (0, nk - 1)])
+    lps = (corners @ a.T)[:, :3]
+    lo, hi = lps.min(axis=0), lps.max(axis=0)
+    step = float(np.min(np.linalg.norm(a[:3, :3], axis=0)) if spacing_mm is None else spacing_mm)
+    if not (np.isfinite(step) and step > 0):
+        raise DataError(f"spacing_mm: expected > 0 mm, got {spacing_mm}")
+    n = np.floor((hi - lo) / step + 1e-6).astype(int) + 1
+    while int(np.prod(n)) > int(max_voxels):
+        step *= max(1.01, (np.prod(n) / float(max_voxels)) ** (1.0 / 3.0))
+        n = np.floor((hi - lo) / step + 1e-6).astype(int) + 1
+    # output (x, y, z) index -> LPS -> source (i, j, k) -> numpy (k, j, i)
+    ijk_from_lps = np.linalg.inv(a)
+    rev = np.eye(3)[::-1]
+    matrix = rev @ ijk_from_lps[:3, :3] * step
+    offset = rev @ (ijk_from_lps[:3, :3] @ lo + ijk_from_lps[:3, 3])
+    direction = a[:3, :3] / np.linalg.norm(a[:3, :3], axis=0)
+    permutation = bool(np.allclose(np.abs(direction), np.round(np.abs(direction)), atol=1e-6))
+    fill = float(vox.min())
+    hu = ndimage.affine_transform(vox.astype(np.float32, copy=False), matrix, offset=offset, output_shape=tuple(n),
+                                  order=0 if permutation else 1, mode="constant", cval=fill, output=np.float32)
+    logger.debug("view volume %s at %.3f mm (%s)", tuple(n), step, "exact" if permutation else "trilinear")
+    return CTVolume(hu, lo, np.full(3, step))
+
+
+def display_window(volume: CTVolume, modality: str | None = "CT") -> tuple[float, float]:
+    """Grey window for the views: CT (or unknown modality with HU-like values) -1000..1000 HU, which shows air, soft
+    tissue, contrast and bone apart; any other modality (MR: arbitrary units) its 1st-99th percentile."""
+    if modality in (None, "CT") and float(volume.hu.min()) >= -1100.0 and float(volume.hu.max()) > 200.0:
+        return (-1000.0, 1000.0)
+    lo, hi = np.percentile(volume.hu[:: max(1, volume.hu.shape[0] // 64)], [1.0, 99.0])
+    return (float(lo), float(hi) if hi > lo else float(lo) + 1.0)
 
 
 # ---------------------------------------------------------------------- views

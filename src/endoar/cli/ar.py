@@ -31,6 +31,14 @@ class DepthPathOpt(str, Enum):
 SIZE_LIMITS = (32, 1024)
 
 
+PLAN_HELP = ("Plan bundle folder (endoar plan import | export): draw its structures, targets and planned path; "
+             "with --views the tri-planar views come from its volume.")
+VIEWS_HELP = ("Write the tri-planar views through the tracked tip (axial / coronal / sagittal PNG) and the navigation "
+              "screen (augmented view + slices) to this folder, refreshed every 0.5 s.")
+REVIEW_HELP = ("At the end, write the case for review in 3D Slicer to this folder: annotations and the tip path as "
+               "markups, the structures as STL (patient frame, LPS).")
+
+
 @app.command("stability")
 def stability(
     scene: Scene = typer.Option(Scene.nasal, "--scene", help="Twin scene (the parametric nasal phantom)."),
@@ -107,6 +115,9 @@ def live(
     meshes: Optional[Path] = typer.Option(None, "--meshes",
                                           help="Also write the scene's airway and critical structures as STL "
                                                "(model frame, LPS, mm) to this folder, to load in Slicer."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help=PLAN_HELP + " The twin's scope flies its planned path."),
+    views: Optional[Path] = typer.Option(None, "--views", help=VIEWS_HELP),
+    review: Optional[Path] = typer.Option(None, "--review", help=REVIEW_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on the twin (EM tracking with 80 ms latency compensated, asynchronous depth,
@@ -115,7 +126,9 @@ def live(
     JSON keys: n_frames, n_not_ok, n_annotations, annotation_rpe_mm (RMS error of the scripted annotation
     against its true projection while in view, mm on the re-projected plane, eq. 2.24), latency (per-stage p50/p95 ms,
     capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
-    meshes (STL files written).
+    meshes (STL files written); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
+    views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
+    --review.
     """
     import time as _time
 
@@ -135,9 +148,17 @@ def live(
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
     w, h = parse_size(size, *SIZE_LIMITS)
-    twin = TwinScene.named(scene.value, seed=seed, image_size=(w, h))
+    the_plan = _load_plan(plan)
+    if the_plan is not None:
+        twin = _plan_twin(the_plan, seed, (w, h))
+        if twin.anatomy.centreline_mm is None:
+            twin.close()
+            raise UserError(f"--plan: {plan} has no planned path (a curve markup) for the scope to fly")
+    else:
+        twin = TwinScene.named(scene.value, seed=seed, image_size=(w, h))
     bridge = recorder = None
     try:
+        plan_views, tip_path = _plan_outputs(twin.anatomy, the_plan, views, review)
         written = []
         if meshes is not None:
             meshes.mkdir(parents=True, exist_ok=True)
@@ -165,6 +186,8 @@ def live(
 
             def on_result(r) -> None:
                 progress.advance(task)
+                if plan_views is not None:
+                    plan_views.update(r.pose.world_from_tool, r.t_ns / 1e9, r.overlay, ok=r.pose.ok)
                 if realtime:
                     _time.sleep(max(0.0, r.t_ns / 1e9 - (_time.perf_counter() - start)))
 
@@ -177,6 +200,8 @@ def live(
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
         }
+        data.update(_finish_plan_outputs(twin.anatomy, the_plan, plan_views, tip_path, review, pipe.annotations,
+                                         patient_from_tracker=None, source="endoar ar live"))
     finally:
         if recorder is not None:
             recorder.close()
@@ -192,6 +217,85 @@ def live(
               "capture->depth p50 (ms)": lat["capture_to_depth"]["p50_ms"], "slicer": data["slicer"],
               "record": data["record"]}, False, title="ar live")
 
+
+
+def _load_plan(path: Optional[Path]):
+    """The plan bundle at `path` (None: no plan), or UserError."""
+    if path is None:
+        return None
+    from endoar.anatomy.plan import read_plan
+    from endoar.errors import EndoarError
+
+    try:
+        return read_plan(path)
+    except EndoarError as exc:
+        raise UserError(f"--plan: {exc}") from None
+
+
+def _plan_twin(plan, seed: int, image_size):
+    from endoar.errors import EndoarError
+    from endoar.twin.scene import TwinScene
+
+    try:
+        return TwinScene.from_plan(plan, seed=seed, image_size=image_size)
+    except EndoarError as exc:
+        raise UserError(f"--plan: {exc}") from None
+
+
+def _plan_outputs(anatomy, plan, views: Optional[Path], review: Optional[Path]):
+    """(PlanViews or None, TipPath or None) for --views / --review; the volume is the plan's, else the anatomy's
+    CT-like one."""
+    from endoar.ar.review import TipPath
+
+    for name, folder in (("--views", views), ("--review", review)):
+        if folder is not None and folder.exists() and not folder.is_dir():
+            raise UserError(f"{name}: {folder} exists and is not a folder")
+    tip_path = TipPath() if review is not None else None
+    if views is None:
+        return None, tip_path
+    from endoar.ar.triplanar import ct_volume_from_anatomy, ct_volume_from_volume, display_window
+    from endoar.pipeline.plan_views import PlanViews
+
+    volume = ct_volume_from_volume(plan.volume) if plan is not None else ct_volume_from_anatomy(anatomy, 1.0)
+    window = display_window(volume, plan.volume.modality if plan is not None else "CT")
+    return PlanViews(volume, views, period_s=0.5, window_hu=window, tip_path=tip_path), tip_path
+
+
+def _finish_plan_outputs(anatomy, plan, plan_views, tip_path, review: Optional[Path], annotations,
+                         patient_from_tracker, source: str) -> dict:
+    """The JSON keys plan / views / review, after the last views are drawn and the review folder is written
+    (without an anatomy the review holds the annotations, the tip path and the registration only)."""
+    out: dict = {}
+    if plan is not None:
+        out["plan"] = {"root": str(plan.root), "anatomy": anatomy.name,
+                       "structures": sorted(anatomy.structures), "targets": len(plan.targets),
+                       "paths": len(plan.paths), "fiducials": len(plan.fiducials)}
+    if plan_views is not None:
+        plan_views.flush()
+        out["views"] = plan_views.summary()
+    if review is not None:
+        from endoar.ar.review import write_slicer_review
+
+        structures = {} if anatomy is None else {"airway": anatomy.airway, **anatomy.structures}
+        if plan is not None:  # the plan's own surfaces (the airway as a solid, as Slicer segmented it)
+            structures = {s.name: s for s in plan.structures}
+            structures.update({k: v for k, v in anatomy.structures.items() if k not in structures})
+        doc = write_slicer_review(review, annotations, structures, tip_path,
+                                  targets=None if plan is None else plan.targets,
+                                  patient_from_tracker=patient_from_tracker,
+                                  meta={"source": source, "plan": None if plan is None else str(plan.root)})
+        out["review"] = {"folder": str(review), **doc}
+    return out
+
+
+
+def _tip_path_sink(tip_path):
+    """A `build_ar_runner` sink that feeds the displayed OK tip positions to a TipPath."""
+    def write(frame) -> None:
+        view = frame.data.get("ar")
+        if view is not None and view.pose.ok:
+            tip_path.add(view.pose.world_from_tool[:3, 3])
+    return write
 
 class RunDepthOpt(str, Enum):
     fused = "fused"
@@ -268,6 +372,11 @@ def run(
                                                                   "annotations to this new MCAP file."),
     duration_s: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: "
                                                                         "when the video ends, or Ctrl-C)."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help=PLAN_HELP + " --registration maps the tracker into "
+                                                                         "the plan's frame."),
+    views: Optional[Path] = typer.Option(None, "--views", help=VIEWS_HELP),
+    review: Optional[Path] = typer.Option(None, "--review", help=REVIEW_HELP + " Adds the registration as "
+                                                                             "TrackerToPatient.tfm."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on real devices: video + tracker -> pose sync (hand-eye chain, latency
@@ -276,7 +385,7 @@ def run(
     JSON keys: frames_in, frames_processed, frames_dropped (pipeline took a newer frame), drops (pipeline,
     video, tracker), not_ok_fraction (processed frames whose pose was not OK: stale banner), status_counts,
     latency (per stage p50_ms / p95_ms, capture_to_output, depth compute), stage_errors, tracking_samples,
-    seconds, video (status, frames, last_error), depth, record, slicer.
+    seconds, video (status, frames, last_error), depth, record, slicer; plan, views and review as in `ar live`.
     """
     import math
     import time as _time
@@ -301,6 +410,20 @@ def run(
         raise UserError(f"--camera: {exc}") from None
     sensor_from_camera = _transform_file(handeye, "--handeye")
     world_from_tracker = _transform_file(registration, "--registration")
+    the_plan = _load_plan(plan)
+    anatomy = overlay_scene = None
+    if the_plan is not None:
+        from endoar.anatomy.plan import plan_anatomy
+        from endoar.ar.overlay import OverlayScene
+
+        try:
+            anatomy = plan_anatomy(the_plan)
+        except EndoarError as exc:
+            raise UserError(f"--plan: {exc}") from None
+        overlay_scene = OverlayScene.from_anatomy(anatomy)
+    elif views is not None:
+        raise UserError("--views: needs --plan (the volume the slices are cut from)")
+    plan_views, tip_path = _plan_outputs(anatomy, the_plan, views, review)
     try:
         source = VideoCaptureSource(video, realtime=True, camera_latency_s=camera_latency_ms / 1e3)
     except DeviceError as exc:
@@ -341,8 +464,12 @@ def run(
             recorder = McapRecorder(record, image_format="jpeg",
                                     metadata={"source": "endoar ar run", "video": video, "tracker": tracker,
                                               "tool": tool})
+        sinks = [plan_views] if plan_views is not None else []
+        if tip_path is not None and plan_views is None:
+            sinks.append(_tip_path_sink(tip_path))
         runner = build_ar_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
                                  world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
+                                 overlay_scene=overlay_scene, sinks=sinks,
                                  latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
                                  wait_ms=latency_ms + 50.0, delay_line=True, log_every_s=0.0 if as_json else 10.0)
         start = _time.monotonic()
@@ -380,6 +507,8 @@ def run(
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
         }
+        data.update(_finish_plan_outputs(anatomy, the_plan, plan_views, tip_path, review, runner.annotations,
+                                         patient_from_tracker=world_from_tracker, source="endoar ar run"))
     finally:
         source.close()
         if recorder is not None:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Optional
 
 import typer
 
 from endoar.cli.common import UserError
+from endoar.errors import DataError
 
 logger = logging.getLogger(__name__)
 
@@ -21,6 +23,10 @@ def serve(
     fps: float = typer.Option(8.0, "--fps", help="Target frame rate of the live view, Hz."),
     image_format: str = typer.Option("jpeg", "--format", help="Streamed frame encoding: jpeg or png."),
     seed: int = typer.Option(0, "--seed", help="Twin seed."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help="Plan bundle folder (endoar plan import | export): "
+                                                             "the twin flies its airway along its planned path, "
+                                                             "draws its structures and targets, and the tri-planar "
+                                                             "views cut its volume (--scene is then ignored)."),
 ) -> None:
     """Serve the live augmented view: click to annotate, drag to draw, layer toggles, warnings, tri-planar views.
 
@@ -45,8 +51,21 @@ def serve(
     if not is_loopback(host) and not token:
         token = new_token()
         typer.echo(f"endoar serve: bound to {host}: access token required; generated token: {token}", err=True)
-    typer.echo(f"endoar serve: preparing the {scene} twin ({w}x{h}) ...", err=True)
-    session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed)
+    the_plan = None
+    if plan is not None:
+        from endoar.anatomy.plan import read_plan
+        from endoar.errors import EndoarError
+
+        try:
+            the_plan = read_plan(plan)
+        except EndoarError as exc:
+            raise UserError(f"--plan: {exc}") from None
+    what = f"plan {plan}" if plan is not None else f"{scene} twin"
+    typer.echo(f"endoar serve: preparing the {what} ({w}x{h}) ...", err=True)
+    try:
+        session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan)
+    except DataError as exc:
+        raise UserError(f"--plan: {exc}") from None
     app = create_app(session, host=host, token=token)
     shown = "localhost" if is_loopback(host) else host
     url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")

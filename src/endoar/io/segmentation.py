@@ -55,6 +55,7 @@ __all__ = [
     "structures_from_label_map",
     "read_segmentation",
     "read_mesh_structure",
+    "write_mesh_structure",
 ]
 
 MeshFrame = Literal["LPS", "RAS", "auto"]
@@ -421,3 +422,27 @@ def read_mesh_structure(path, frame: MeshFrame = "LPS", name: str | None = None)
         faces = faces[:, ::-1]  # a reflection turns the winding inside out; keep the normals outward
     return Structure(name=name or path.name[: -len(path.suffix)], vertices_lps_mm=verts, faces=faces,
                      source=str(path))
+
+
+def write_mesh_structure(structure: Structure, path, frame: Literal["LPS", "RAS"] = "LPS") -> Path:
+    """Write a `Structure` as a binary STL for 3D Slicer, in `frame` ("LPS", Slicer's default, or "RAS").
+
+    The 80-byte STL header says `SPACE=<frame>` as Slicer's own exports do, so Slicer (and `read_mesh_structure(...,
+    frame="auto")`) reads it in the right frame. RAS vertices are mirrored with `lps_from_ras()` and the faces re-wound,
+    so normals keep pointing out of the solid.
+    """
+    import trimesh
+
+    if frame not in ("LPS", "RAS"):
+        raise DataError(f"frame: expected 'LPS' or 'RAS', got {frame!r}")
+    path = Path(path)
+    if path.suffix.lower() != ".stl":
+        raise DataError(f"{path}: expected a .stl file name")
+    verts, faces = structure.vertices_lps_mm, structure.faces
+    if frame == "RAS":
+        verts, faces = verts @ lps_from_ras()[:3, :3].T, faces[:, ::-1]
+    data = bytearray(trimesh.Trimesh(verts, faces, process=False).export(file_type="stl"))
+    data[:80] = f"endoar {structure.name} SPACE={frame}".encode("ascii", "replace")[:80].ljust(80, b" ")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(bytes(data))
+    return path

@@ -5,6 +5,11 @@
 - TUM trajectories: one pose per line `t x y z qx qy qz qw` (quat_xyzw, scalar last), '#' comments.
   Translations are in mm in endoar's files (TUM's own benchmark uses m: convert at the boundary).
 - Point sets: N x 3 text, mm.
+- ITK transform files (`.tfm`, "#Insight Transform File V1.0", AffineTransform_double_3_3), as 3D Slicer loads
+  them: ITK stores the *resampling* transform (from the fixed space to the moving one), in LPS; Slicer makes a
+  linear transform node whose to-parent transform is its inverse (and converts LPS <-> RAS itself).
+  `write_itk_transform(path, parent_from_child)` therefore writes `child_from_parent`: loaded in Slicer, the node
+  moves data in the child's coordinates into the parent's (e.g. tracker -> patient).
 
 Bad files raise `DataError` quoting the path and what is wrong. Non-finite poses are kept by
 `read_pose_files(..., allow_nan=True)` so that a tracker's "lost" sample can be flagged, not crash.
@@ -23,7 +28,8 @@ from endoar.geometry.transforms import quat_xyzw_from_transform, transform_from_
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["read_matrix_file", "read_pose_files", "read_tum", "write_tum", "read_points", "read_poses", "write_matrix"]
+__all__ = ["read_matrix_file", "read_pose_files", "read_tum", "write_tum", "read_points", "read_poses", "write_matrix",
+           "write_itk_transform", "read_itk_transform"]
 
 
 def _load_text(path: Path) -> np.ndarray:
@@ -126,3 +132,52 @@ def read_points(path, allow_nan: bool = False) -> np.ndarray:
     if not allow_nan and not np.all(np.isfinite(arr)):
         raise DataError(f"{path}: contains NaN or inf")
     return arr
+
+
+_ITK_HEADER = "#Insight Transform File V1.0"
+
+
+def write_itk_transform(path, parent_from_child) -> Path:
+    """Write a rigid `parent_from_child` (4, 4, LPS mm) as an ITK `.tfm` that 3D Slicer loads as the linear
+    transform node child -> parent (module docstring: the file holds the inverse)."""
+    from endoar.geometry.transforms import check_transform, invert_transform
+
+    m = invert_transform(check_transform(parent_from_child, "parent_from_child"))
+    params = " ".join(repr(float(v)) for v in [*m[:3, :3].ravel(), *m[:3, 3]])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"{_ITK_HEADER}\n#Transform 0\nTransform: AffineTransform_double_3_3\nParameters: {params}\n"
+                    "FixedParameters: 0 0 0\n", encoding="ascii")
+    return path
+
+
+def read_itk_transform(path) -> np.ndarray:
+    """Read a `.tfm` written by `write_itk_transform` (or ITK / Slicer: one affine, fixed centre) and return the
+    to-parent `parent_from_child` (4, 4, LPS mm) Slicer would show."""
+    from endoar.errors import FrameError
+    from endoar.geometry.transforms import check_transform, invert_transform
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    lines = [ln.strip() for ln in path.read_text(encoding="ascii", errors="replace").splitlines()]
+    if not lines or lines[0] != _ITK_HEADER:
+        raise DataError(f"{path}: not an ITK transform file (expected {_ITK_HEADER!r})")
+    fields = dict(ln.split(":", 1) for ln in lines if ":" in ln and not ln.startswith("#"))
+    kind = fields.get("Transform", "").strip()
+    if not kind.startswith(("AffineTransform_", "MatrixOffsetTransformBase_")) or not kind.endswith("_3_3"):
+        raise DataError(f"{path}: expected a 3-D AffineTransform, got {kind!r}")
+    try:
+        p = np.array(fields["Parameters"].split(), dtype=np.float64)
+        c = np.array(fields.get("FixedParameters", "0 0 0").split(), dtype=np.float64)
+    except (KeyError, ValueError) as exc:
+        raise DataError(f"{path}: malformed Parameters / FixedParameters ({exc})") from None
+    if p.shape != (12,) or c.shape != (3,) or not np.all(np.isfinite(p)):
+        raise DataError(f"{path}: expected 12 finite parameters and a 3-D centre")
+    m = np.eye(4)
+    m[:3, :3] = p[:9].reshape(3, 3)
+    m[:3, 3] = p[9:] + c - m[:3, :3] @ c  # ITK: y = A (x - c) + t + c
+    try:
+        return invert_transform(check_transform(m, "transform"))
+    except FrameError as exc:
+        raise DataError(f"{path}: not a rigid transform ({exc})") from None

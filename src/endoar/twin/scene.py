@@ -178,6 +178,21 @@ class TwinScene:
         return cls(anatomy, scope, backend=backend, seed=seed, **options)
 
     @classmethod
+    def from_plan(cls, plan, seed: int = 0, backend: str = "auto", image_size=(256, 256),
+                  endoscope: VirtualEndoscope | None = None, **options) -> "TwinScene":
+        """A patient's plan (`endoar.anatomy.plan.Plan` or its bundle folder) as the twin's scene: its airway
+        surface seen by the virtual scope, its structures and targets (`endoar.anatomy.plan.plan_anatomy`).
+
+        Raises:
+            DataError: not a plan bundle, or a plan without an "airway" structure.
+        """
+        from endoar.anatomy.plan import Plan, plan_anatomy, read_plan
+
+        anatomy = plan_anatomy(plan if isinstance(plan, Plan) else read_plan(plan))
+        scope = endoscope or VirtualEndoscope.default(image_size=image_size)
+        return cls(anatomy, scope, backend=backend, seed=seed, **options)
+
+    @classmethod
     def named(cls, scene: str, seed: int = 0, **kwargs) -> "TwinScene":
         """`nasal` or `iladder` by name (the dataset writer's entry)."""
         if scene == "nasal":
