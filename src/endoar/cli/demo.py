@@ -82,6 +82,9 @@ def demo(
         sections.append(("AR end to end", lambda: ar_section.build_ar(report, out, seed=seed)))
     except ImportError:
         logger.debug("AR section not available")
+    from endoar.report import plan_section  # a patient's plan: files in, round trip, navigation screen
+
+    sections.append(("patient plan", lambda: plan_section.build_plan(report, out, seed=seed)))
     from endoar.report import robot_section  # chapter 3: soft robot, FBG fibre, online ELM
 
     sections.append(("soft robot + FBG", lambda: robot_section.build_robot(report, out, seed=seed)))
