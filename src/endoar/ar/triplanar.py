@@ -226,7 +226,8 @@ def ct_volume_from_volume(volume, spacing_mm: float | None = None, max_voxels: i
 
     Returns:
         CTVolume (origin = the centre of the grid's first voxel, LPS mm; no labels); voxels outside the
-        source volume hold its minimum intensity.
+        source volume hold its minimum intensity. An anisotropic volume is shown on an isotropic grid of its finest
+        spacing (nearest voxel along the coarse axis), coarser where that would pass `max_voxels`.
     """
     if int(max_voxels) < 8:
         raise DataError(f"max_voxels: expected >= 8, got {max_voxels}")
@@ -253,7 +254,8 @@ def ct_volume_from_volume(volume, spacing_mm: float | None = None, max_voxels: i
     direction = a[:3, :3] / np.linalg.norm(a[:3, :3], axis=0)
     permutation = bool(np.allclose(np.abs(direction), np.round(np.abs(direction)), atol=1e-6))
     fill = float(vox.min())
-    hu = ndimage.affine_transform(vox.astype(np.float32, copy=False), matrix, offset=offset, output_shape=tuple(n),
+    src = vox if vox.dtype.kind in "iuf" and vox.dtype.itemsize <= 4 else vox.astype(np.float32)  # no float copy
+    hu = ndimage.affine_transform(src, matrix, offset=offset, output_shape=tuple(n),
                                   order=0 if permutation else 1, mode="constant", cval=fill, output=np.float32)
     logger.debug("view volume %s at %.3f mm (%s)", tuple(n), step, "exact" if permutation else "trilinear")
     return CTVolume(hu, lo, np.full(3, step))

@@ -28,7 +28,8 @@ from typing import Callable
 
 import numpy as np
 
-from endoar.fusion.elm import OnlineELM
+from endoar.fusion.elm import OnlineELM, PosePrediction
+from endoar.fusion.physics import PhysicsELM
 from endoar.fusion.fuse import PoseFilter, ThesisGate
 from endoar.geometry.transforms import interpolate_transforms, invert_transform
 from endoar.registration.points import register_points
@@ -36,7 +37,9 @@ from endoar.slam.evaluate import align_sim3, apply_sim3
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FUSION_SCENARIOS", "THESIS_FUSION", "FusionRun", "run_fusion_experiment", "sim3_errors"]
+__all__ = ["FBG_MODELS", "FUSION_SCENARIOS", "THESIS_FUSION", "FusionRun", "run_fusion_experiment", "sim3_errors"]
+
+FBG_MODELS = ("physics", "elm")
 
 FUSION_SCENARIOS = ("normal", "obstacle", "occlusion", "darkness", "glare", "temperature", "base-motion")
 
@@ -130,6 +133,26 @@ def _apply_sim3(sim3: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     return out
 
 
+class _ShiftsOnlyELM:
+    """The plain OnlineELM behind PhysicsELM's (shifts, pressures) interface (the pressures unused): the ablation."""
+
+    def __init__(self, n_inputs: int, n_nodes: int, seed: int):
+        self.elm = OnlineELM(n_inputs, n_nodes, seed=seed)
+
+    @property
+    def fitted(self) -> bool:
+        return self.elm.fitted
+
+    def fit(self, shifts_pm, pressures_kpa, target_from_tip) -> None:
+        self.elm.fit(shifts_pm, target_from_tip)
+
+    def update(self, shifts_pm, pressures_kpa, target_from_tip) -> None:
+        self.elm.update(shifts_pm, target_from_tip)
+
+    def predict(self, shifts_pm, pressures_kpa) -> PosePrediction:
+        return self.elm.predict(shifts_pm)
+
+
 def _vo_covariance(reproj_px: float, inliers: int) -> np.ndarray:
     """Measurement covariance of an anchored VO pose (rotation rad, position mm): grows with e_s, falls with
     the number of inliers (modelled, not fitted to the truth)."""
@@ -147,7 +170,7 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
                           n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 150,
                           consistency_sigma: float = 4.0, patience_s: float = 3.0, vo_prior: bool = True,
-                          frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
+                          fbg_model: str = "physics", frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
 
     Args:
@@ -163,6 +186,9 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         patience_s: a disagreement lasting longer than this is taken as FBG drift, and the VO is learned again.
         vo_prior: give the VO the FBG pose (mapped into its current map by the segment's anchor) as the prior
             it relocalises from after a loss (the camera moves while it is covered or dark).
+        fbg_model: "physics" (default): the constant-curvature arc prior from the shifts and the commanded
+            pressures, with an RBF ELM on its residual (`fusion.physics.PhysicsELM`; it extrapolates where the
+            camera never looked, e.g. in darkness); "elm": the thesis's RBF ELM on the shifts alone.
         frame_hook: called with (frame, poses dict of camera poses by source) per camera frame (mosaics).
     """
     from endoar.robot.continuum import SoftRobot
@@ -172,6 +198,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
 
     if scenario not in FUSION_SCENARIOS:
         raise ValueError(f"scenario: expected one of {', '.join(FUSION_SCENARIOS)}, got {scenario!r}")
+    if fbg_model not in FBG_MODELS:
+        raise ValueError(f"fbg_model: expected one of {', '.join(FBG_MODELS)}, got {fbg_model!r}")
     if not duration_s > (n_init + anchor_frames) / 30.0 + 5.0:
         raise ValueError(f"duration_s: expected more than {(n_init + anchor_frames) / 30.0 + 5.0:.0f} s "
                          f"(the VO and ELM initialisation), got {duration_s}")
@@ -193,7 +221,11 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     vo = VisualOdometry(camera)
     gate = ThesisGate(lower_px=update_gate_px)
     filt = PoseFilter()
-    elm = OnlineELM(run.shifts_pm.shape[1], 200, seed=seed)
+    n_gratings, n_chambers = run.shifts_pm.shape[1], run.pressures_kpa.shape[1]
+    if fbg_model == "physics":  # residual: RBF nodes only, so that far from the data the arc prior speaks alone
+        elm = PhysicsELM(n_gratings, n_chambers, 200, seed=seed, linear_terms=False)
+    else:
+        elm = _ShiftsOnlyELM(n_gratings, 200, seed=seed)
     m = len(run.camera_t_ns)
     nan_pose = np.full((4, 4), np.nan)
     sources = {k: np.full((m, 4, 4), np.nan) for k in ("slam", "fbg", "fusion", "filter")}
@@ -202,7 +234,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     reproj = np.full(m, np.nan)
     fused_source = np.empty(m, dtype=object)
     anchors: dict[int, np.ndarray] = {}
-    pending: dict[int, list] = {}  # segment -> [(vo pose, reference camera position, shifts, trusted)]
+    pending: dict[int, list] = {}  # segment -> [(vo pose, reference camera position, shifts, trusted, pressures)]
     last_slam = nan_pose
     vo_segment = -1
     elm_updates = 0
@@ -233,7 +265,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
             stream_source[j] = "none"
             if not elm.fitted or not np.all(np.isfinite(run.shifts_pm[j])):
                 continue
-            pred = elm.predict(run.shifts_pm[j])
+            pred = elm.predict(run.shifts_pm[j], run.pressures_kpa[j])
             z_w = pred.transforms()[0] @ tip_from_camera
             z_c, e_prev = None, np.inf
             if last_camera is not None:
@@ -249,11 +281,12 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         t0 = time.perf_counter()
         frame = scene.render(run.world_from_camera[k], t_s, schedule(t_s), frame_index=k)
         shifts = shifts_at_frames[k]
+        pressures = pressures_at_frames[k]
         fbg_ok = bool(np.all(np.isfinite(shifts)))
         # the FBG pose, in the VO's current map, is the VO's prior for relocalising after a loss
         prior = None
         if vo_prior and elm.fitted and fbg_ok and vo_segment in anchors:
-            fbg_camera = elm.predict(shifts).transforms()[0] @ tip_from_camera
+            fbg_camera = elm.predict(shifts, pressures).transforms()[0] @ tip_from_camera
             prior = _apply_sim3(np.linalg.inv(anchors[vo_segment]), fbg_camera)
         t1 = time.perf_counter()
         vf = vo.process(frame.grey, t_s, prior_world_from_camera=prior)
@@ -276,7 +309,8 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
                 ref = kin_camera if first else (sources["fusion"][k - 1] if k else nan_pose)
                 if np.all(np.isfinite(ref)):
                     pending.setdefault(vf.segment, []).append(
-                        (vf.world_from_camera.copy(), ref[:3, 3].copy(), shifts.copy(), ok_frame and fbg_ok))
+                        (vf.world_from_camera.copy(), ref[:3, 3].copy(), shifts.copy(), ok_frame and fbg_ok,
+                         pressures.copy()))
                 need = n_init if first else anchor_frames
                 if len(pending.get(vf.segment, [])) >= need:
                     rows = pending.pop(vf.segment)
@@ -292,13 +326,13 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
                             use = [r for r in rows if r[3]]
                             if len(use) >= 10:
                                 labels = np.stack([_apply_sim3(anchors[vf.segment], r[0]) @ camera_from_tip for r in use])
-                                elm.fit(np.stack([r[2] for r in use]), labels)
+                                elm.fit(np.stack([r[2] for r in use]), np.stack([r[4] for r in use]), labels)
         trusted = camera_pose is not None and ok_frame
         # --- consistency: a VO pose far outside the ELM's predicted uncertainty is not learned from (a hand's
         #     features can fool the VO with a low e_s); a disagreement that persists for `patience_s` means the
         #     FBG side drifted (temperature, base motion) and the VO is believed again
         if trusted and fbg_ok and elm.fitted and consistency_sigma > 0:
-            prior = elm.predict(shifts)
+            prior = elm.predict(shifts, pressures)
             p_elm = (prior.transforms()[0] @ tip_from_camera)[:3, 3]
             sigma_vo = float(np.sqrt(np.trace(_vo_covariance(vf.reproj_rms_px, vf.n_inliers)[3:, 3:])))
             spread = np.hypot(float(prior.position_std_mm[0]), sigma_vo)
@@ -313,12 +347,12 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         if trusted and fbg_ok and elm.fitted:
             label = camera_pose @ camera_from_tip
             tu = time.perf_counter()
-            elm.update(shifts, label)
+            elm.update(shifts, pressures, label)
             update_s.append(time.perf_counter() - tu)
             elm_updates += 1
         fbg_pose, fbg_std, fbg_ori = None, float("nan"), float("nan")
         if elm.fitted and fbg_ok:
-            pred = elm.predict(shifts)
+            pred = elm.predict(shifts, pressures)
             fbg_pose = pred.transforms()[0] @ tip_from_camera
             fbg_std, fbg_ori = float(pred.position_std_mm[0]), float(pred.orientation_std_deg[0])
         # --- sources at this frame
