@@ -565,3 +565,22 @@ def test_exception_bad_constructor_args():
             IGTLServer(srv.port).start()
     finally:
         srv.close()
+
+
+def test_exception_non_rigid_transform_is_invalid_not_ok(rng):
+    """Issue 11 class 2: a TRANSFORM of diag(3, 3, 3, 1) (or any scaled / sheared matrix) arrives as INVALID."""
+    good = _random_transform(rng)
+
+    def handler(conn):
+        for dev, m in (("ScaledToTracker", np.diag([3.0, 3.0, 3.0, 1.0])), ("GoodToTracker", good)):
+            conn.sendall(pyigtl.TransformMessage(m, device_name=dev).pack())
+        time.sleep(5)
+
+    raw = _RawServer(handler)
+    try:
+        with IGTLTrackerSource("127.0.0.1", raw.port, stale_s=1.0) as src:
+            s = _first(src, lambda s: len(s.tools) == 2)
+    finally:
+        raw.close()
+    assert s.pose("Scaled").status is ToolStatus.INVALID and not s.pose("Scaled").ok
+    assert s.pose("Good").ok

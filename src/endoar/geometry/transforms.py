@@ -21,6 +21,8 @@ from endoar.errors import FrameError, ShapeError
 __all__ = [
     "make_transform",
     "check_transform",
+    "rigid_error",
+    "RIGID_TOLERANCE",
     "invert_transform",
     "compose",
     "transform_points",
@@ -78,6 +80,22 @@ def check_transform(transform, name: str = "transform", tol: float = 1e-6) -> np
     if np.any(det < 0):
         raise FrameError(f"{name}: rotation part is a reflection (det = {np.min(det):.3f}, expected +1)")
     return t
+
+
+#: largest `rigid_error` of a pose a tracker may send (float32 matrices, 6-digit text files are ~1e-6)
+RIGID_TOLERANCE = 1e-3
+
+
+def rigid_error(transform) -> float:
+    """How far a (4, 4) matrix is from a proper rigid transform: the largest of max |R^T R - I|, |det R - 1| and
+    max |last row - (0, 0, 0, 1)|; inf for a wrong shape or a non-finite entry. The one test of "is this a pose"
+    for poses entering endoar (`endoar.streams.records.ToolPose`: INVALID above `RIGID_TOLERANCE`)."""
+    t = np.asarray(transform, dtype=np.float64)
+    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+        return float("inf")
+    r = t[:3, :3]
+    return float(max(np.abs(r.T @ r - np.eye(3)).max(), abs(np.linalg.det(r) - 1.0),
+                     np.abs(t[3] - (0.0, 0.0, 0.0, 1.0)).max()))
 
 
 def invert_transform(transform) -> np.ndarray:

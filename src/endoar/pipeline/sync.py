@@ -54,7 +54,7 @@ from scipy.spatial.transform import Rotation
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
 from endoar.geometry.transforms import check_transform
-from endoar.streams.records import ToolStatus, TrackingSample
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 from endoar.streams.synced import SyncedPose, SyncStatus
 
 __all__ = [
@@ -68,7 +68,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-_STATUS_CODES = {ToolStatus.OK: 0, ToolStatus.MISSING: 1, ToolStatus.OUT_OF_VOLUME: 2, ToolStatus.DISTORTED: 3}
+_STATUS_CODES = {ToolStatus.OK: 0, ToolStatus.MISSING: 1, ToolStatus.OUT_OF_VOLUME: 2, ToolStatus.DISTORTED: 3,
+                 ToolStatus.INVALID: 4}
 _CODE_STATUS = {v: k for k, v in _STATUS_CODES.items()}
 
 
@@ -190,13 +191,12 @@ class PoseBuffer:
         Args:
             t_ns: arrival stamp, host monotonic ns.
             tracker_from_tool: (4, 4) float64, mm (NaN allowed for non-OK status).
-            status: the tracker's ToolStatus; an OK status with a non-finite pose is stored as MISSING.
+            status: the tracker's ToolStatus; an OK status with a non-finite pose is stored as MISSING, a matrix
+                that is not rigid as INVALID (`ToolPose`).
             quality: the tracker's quality indicator.
         """
         pose = check_shape(tracker_from_tool, "4 4", name="tracker_from_tool", finite=False)
-        status = ToolStatus(status)
-        if status is ToolStatus.OK and not np.all(np.isfinite(pose)):
-            status = ToolStatus.MISSING
+        status = ToolPose(pose, status).status  # the one validation: NaN -> MISSING, not rigid -> INVALID
         t = int(t_ns)
         with self._cond:
             if self._n and t <= self._t[(self._head - 1) % self.capacity]:

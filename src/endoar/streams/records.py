@@ -15,6 +15,7 @@ from typing import Mapping
 import numpy as np
 
 from endoar.errors import ShapeError
+from endoar.geometry.transforms import RIGID_TOLERANCE, rigid_error
 
 __all__ = ["ToolStatus", "ToolPose", "TrackingSample", "VideoFrame", "DepthFrame", "FBGSample", "now_ns"]
 
@@ -31,6 +32,7 @@ class ToolStatus(str, enum.Enum):
     MISSING = "MISSING"  # not seen / dropout / lost
     OUT_OF_VOLUME = "OUT_OF_VOLUME"  # outside the measurement volume
     DISTORTED = "DISTORTED"  # seen, but the solver residual says the field is disturbed
+    INVALID = "INVALID"  # the matrix is not a rigid transform (scaled, sheared, reflected, bad last row)
 
 
 def _frozen_array(a, shape=None) -> np.ndarray:
@@ -47,7 +49,8 @@ class ToolPose:
 
     Attributes:
         tracker_from_tool: (4, 4) float64, mm; all-NaN when the tool is MISSING.
-        status: ToolStatus.
+        status: ToolStatus; a finite matrix that is not rigid (`rigid_error` > `RIGID_TOLERANCE`) is made INVALID
+            whatever the source said.
         quality: solver/tracker error indicator (NDI "RMS error", our EM solver's voltage residual), lower is better; NaN if unknown.
     """
 
@@ -60,6 +63,9 @@ class ToolPose:
         object.__setattr__(self, "status", ToolStatus(self.status))
         if self.status is ToolStatus.OK and not np.all(np.isfinite(self.tracker_from_tool)):
             object.__setattr__(self, "status", ToolStatus.MISSING)  # a NaN pose is never "OK"
+        elif self.status is not ToolStatus.MISSING and np.all(np.isfinite(self.tracker_from_tool)) \
+                and rigid_error(self.tracker_from_tool) > RIGID_TOLERANCE:
+            object.__setattr__(self, "status", ToolStatus.INVALID)  # one check for every source (IGTL, NDI, files)
 
     @property
     def ok(self) -> bool:
