@@ -189,8 +189,24 @@ def test_exception_rank_deficient(name, make, msg, method):
         with pytest.raises(CalibrationError, match=">= 3 poses"):
             calibrate_pivot(poses, method)
         return
-    with pytest.raises(CalibrationError, match=msg if method == "aos" else "rank"):
+    with pytest.raises(CalibrationError, match=msg if method == "aos" else "well-conditioned"):
         calibrate_pivot(poses, method)
+
+
+def test_exception_nonsense_is_an_error_not_a_result(shared_data):
+    """Issue 11 class 5: two real poses (rank 5 in exact arithmetic, ~1e8 condition number in floating point) used to
+    give a tip 3e7 mm away with rms 1.6e-8; 1e300 mm translations gave a clean-looking number."""
+    from endoar.calibration.pivot import MAX_CONDITION
+    from endoar.io.text import read_poses
+
+    _, poses = read_poses([shared_data / "scikit-surgerycalibration/tests/data/PivotCalibration"])
+    assert calibrate_pivot(poses).rms_3d_mm < 5.0  # all 57 poses: well conditioned (3.05 mm, a real pointer)
+    with pytest.raises(CalibrationError, match=f"ill-conditioned.*> {MAX_CONDITION:g}"):
+        calibrate_pivot(poses[:2])
+    far = poses.copy()
+    far[:, :3, 3] *= 1e300
+    with pytest.raises(CalibrationError, match="mm from the tracker"):
+        calibrate_pivot(far)
 
 
 def test_exception_bad_input():

@@ -15,7 +15,8 @@ poses rotated about a single axis; three poses with non-parallel relative axes a
 why the RANSAC minimal set here is 3 poses.
 
 Methods:
-    "aos": eq. 2.12 by `numpy.linalg.lstsq`; a rank-deficient system raises `CalibrationError`.
+    "aos": eq. 2.12 by `numpy.linalg.lstsq`; a rank-deficient or ill-conditioned system (condition number above
+        `MAX_CONDITION`) raises `CalibrationError` instead of returning a tip far away with a tiny residual.
     "ransac": minimal sets of 3 poses, consensus on the 3-D residual `|r_i| < ransac_threshold_mm`, the
         largest consensus set (ties: smallest summed squared residual) refit with AOS; the refit's inliers
         are re-evaluated until the set stops changing (at most 10 times).
@@ -50,6 +51,11 @@ logger = logging.getLogger(__name__)
 
 PIVOT_METHODS = ("aos", "ransac", "sphere")
 _RANK_RTOL = 1e-9  # singular values below this fraction of the largest count as zero
+#: largest condition number of the eq. 2.12 system accepted: real NDI pivoting gives 10-20, rotations of 1 deg about
+#: 110; two poses (rank 5 in exact arithmetic) give ~1e8 and a tip metres away with a ~0 residual
+MAX_CONDITION = 1e4
+#: largest marker translation accepted, mm (100 m: beyond any tracker's volume; larger values are not mm poses)
+MAX_TRANSLATION_MM = 1e5
 _MAX_LO_STEPS = 10  # RANSAC: refit / re-evaluate rounds on the consensus set
 
 
@@ -126,6 +132,12 @@ def _check_poses(tracker_from_marker) -> np.ndarray:
             f"tracker_from_marker: poses {np.flatnonzero(bad).tolist()} contain NaN/inf (tracking lost?); "
             "drop them before calibrating"
         )
+    far = np.abs(poses[:, :3, 3]).max(axis=1) > MAX_TRANSLATION_MM  # (no overflow on 1e300)
+    if np.any(far):
+        raise CalibrationError(
+            f"tracker_from_marker: poses {np.flatnonzero(far)[:10].tolist()} are more than {MAX_TRANSLATION_MM:g} mm "
+            "from the tracker (not poses in mm?)"
+        )
     try:
         check_transform(poses, name="tracker_from_marker")
     except EndoarError:
@@ -155,8 +167,12 @@ def _solve_aos(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             "rotations about a single axis leave the tip undetermined)"
         )
     cond = sv[0] / sv[-1]
-    if cond > 1e6:
-        logger.warning("pivot system is ill-conditioned (condition number %.3g): rotations barely vary", cond)
+    if cond > MAX_CONDITION:
+        raise CalibrationError(
+            f"tracker_from_marker: pivot system (eq. 2.12) is ill-conditioned with {len(poses)} poses (condition "
+            f"number {cond:.3g} > {MAX_CONDITION:g}): the rotations barely vary or turn about one axis; pivot the tool "
+            "over a cone of at least +-15 deg in two directions"
+        )
     return x[:3], x[3:]
 
 
@@ -176,10 +192,11 @@ def _ransac(poses: np.ndarray, threshold_mm: float, iterations: int, seed: int) 
     a = np.concatenate([sub[..., :3, :3], np.broadcast_to(-np.eye(3), (k, 3, 3, 3))], axis=3).reshape(k, 9, 6)
     b = -sub[..., :3, 3].reshape(k, 9)
     u, s, vt = np.linalg.svd(a, full_matrices=False)
-    ok = s[:, -1] > _RANK_RTOL * s[:, 0]
+    ok = s[:, -1] * MAX_CONDITION > s[:, 0]
     if not np.any(ok):
         raise CalibrationError(
-            f"tracker_from_marker: no RANSAC minimal set of 3 poses had a rank-6 system in {iterations} tries"
+            f"tracker_from_marker: no RANSAC minimal set of 3 poses had a well-conditioned system (condition "
+            f"number <= {MAX_CONDITION:g}) in {iterations} tries"
         )
     u, s, vt, b = u[ok], s[ok], vt[ok], b[ok]
     x = np.einsum("kji,kj->ki", vt, np.einsum("kji,kj->ki", u, b) / s)  # (K, 6)
@@ -272,6 +289,8 @@ def calibrate_pivot(
     else:
         pivot, radius = _sphere_fit(poses[:, :3, 3], sphere_refine)
         tip = np.mean(np.einsum("nji,nj->ni", poses[:, :3, :3], pivot - poses[:, :3, 3]), axis=0)
+    if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(pivot))):
+        raise CalibrationError("tracker_from_marker: the solution is not finite (degenerate poses)")
     res = pivot_residuals(poses, tip, pivot)
     rms_c, rms_3d, mean_3d = _stats(res[mask])
     return PivotCalibration(
