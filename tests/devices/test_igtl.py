@@ -584,3 +584,21 @@ def test_exception_non_rigid_transform_is_invalid_not_ok(rng):
         raw.close()
     assert s.pose("Scaled").status is ToolStatus.INVALID and not s.pose("Scaled").ok
     assert s.pose("Good").ok
+
+
+def test_exception_idle_clients_cannot_lock_the_server_out():
+    """Issue 11 class 7: clients that connect and never read used to fill max_clients for minutes."""
+    with IGTLServer(0, max_clients=2, evict_idle_s=0.3) as srv:
+        idle = [socket.create_connection(("127.0.0.1", srv.port)) for _ in range(2)]
+        assert srv.wait_clients(2, 2.0)
+        time.sleep(0.5)  # both idle longer than evict_idle_s
+        legit = socket.create_connection(("127.0.0.1", srv.port))
+        deadline = time.monotonic() + 3.0
+        while srv.n_evicted < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert srv.n_evicted == 1 and srv.n_clients == 2
+        srv.send_transform("ScopeToTracker", np.eye(4), space="RAS")
+        legit.settimeout(3.0)
+        assert len(legit.recv(4096)) >= 58  # an OpenIGTLink header at least: the newcomer is served
+        for s in (*idle, legit):
+            s.close()

@@ -756,6 +756,7 @@ class IGTLSender:
         self.n_sent = 0
         self.bytes_sent = 0
         self.dropped = 0
+        self._progress: dict[str, float] = {}  # peer -> monotonic time of its last completed send or receive
 
     # -- public send API
     def send_transform(self, device_name: str, transform, *, space: Space = "LPS", timestamp_s: float | None = None) -> None:
@@ -908,6 +909,7 @@ class IGTLSender:
         sent: dict[str, int] = {}
         bell = 0
         sock.settimeout(self.send_timeout_s)
+        self._progress[peer] = time.monotonic()
         while not self._stop.is_set():
             got = self._bell.wait_newer(bell, _POLL_S)
             if got is not None:
@@ -918,6 +920,7 @@ class IGTLSender:
                         return "peer closed the connection"
                 except OSError as exc:
                     return f"socket error: {exc}"
+                self._progress[peer] = time.monotonic()
             with self._slots_lock:
                 slots = list(self._slots.items())
             for device, slot in slots:
@@ -937,6 +940,7 @@ class IGTLSender:
                     return f"send timed out after {self.send_timeout_s:g} s (peer not reading)"
                 except OSError as exc:
                     return f"send failed: {exc}"
+                self._progress[peer] = time.monotonic()
                 with self._stats_lock:
                     self.n_sent += 1
                     self.bytes_sent += len(data)
@@ -964,11 +968,16 @@ class IGTLServer(IGTLSender):
     Args:
         port: TCP port; 0 picks a free one (read `.port` after `start()`).
         host: interface to bind; "127.0.0.1" (default) accepts local clients only, "0.0.0.0" all.
-        max_clients: further connections are refused (closed at once).
+        max_clients: connected clients at most; when full, a new connection evicts the client whose last completed
+            send or receive is oldest if that was more than `evict_idle_s` ago, else it is refused (closed at once).
+        evict_idle_s: see `max_clients`, s.
+        send_buffer_bytes: the kernel send buffer per client (SO_SNDBUF): small, so that a client that does not read
+            stalls (and is dropped after `send_timeout_s`) within seconds instead of after megabytes.
         send_timeout_s, reference: as `IGTLSender`.
 
     Clients may vanish at any time (closed, reset, half-open): a failed or stalled send drops that
-    client only. `start()` raises DeviceError if the port cannot be bound; nothing else raises.
+    client only; idle or non-reading clients cannot lock the server out (`max_clients`). `start()` raises
+    DeviceError if the port cannot be bound; nothing else raises.
     """
 
     def __init__(
@@ -977,11 +986,16 @@ class IGTLServer(IGTLSender):
         host: str = "127.0.0.1",
         *,
         max_clients: int = 8,
+        evict_idle_s: float = 5.0,
+        send_buffer_bytes: int = 64 * 1024,
         send_timeout_s: float = 2.0,
         reference: str = "Tracker",
     ) -> None:
         if not (isinstance(port, int) and 0 <= port < 65536):
             raise DeviceError(f"port: expected an int in 0..65535, got {port!r}")
+        self.evict_idle_s = _check_positive(evict_idle_s, "evict_idle_s")
+        self.send_buffer_bytes = int(_check_positive(send_buffer_bytes, "send_buffer_bytes"))
+        self.n_evicted = 0
         super().__init__(send_timeout_s=send_timeout_s, reference=reference, name=f"igtl-server:{port}")
         self.host = host
         self._requested_port = port
@@ -1078,10 +1092,11 @@ class IGTLServer(IGTLSender):
                 self._stop.wait(_POLL_S)
                 continue
             peer = f"{addr[0]}:{addr[1]}"
-            if self.n_clients >= self.max_clients:
+            if self.n_clients >= self.max_clients and not self._evict_idlest():
                 self._warn.warning("full", "%s: refusing %s (max_clients=%d)", self.name, peer, self.max_clients)
                 sock.close()
                 continue
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
             with self._clients_lock:
@@ -1093,6 +1108,27 @@ class IGTLServer(IGTLSender):
             logger.info("%s: client %s connected", self.name, peer)
             thread.start()
 
+    def _evict_idlest(self) -> bool:
+        """Disconnect the client with the oldest progress if it is older than `evict_idle_s`; True if one was."""
+        now = time.monotonic()
+        with self._clients_lock:
+            idle = [(self._progress.get(peer, 0.0), cid, sock, peer) for cid, (sock, _t, peer) in self._clients.items()]
+        if not idle:
+            return False
+        last, cid, sock, peer = min(idle)
+        if now - last < self.evict_idle_s:
+            return False
+        self._warn.warning("evict", "%s: evicting %s (no progress for %.1f s) for a new client", self.name, peer,
+                           now - last)
+        with self._clients_lock:
+            self._clients.pop(cid, None)
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self.n_evicted += 1
+        return True
+
     def _client_loop(self, cid: int, sock: socket.socket, peer: str) -> None:
         try:
             reason = self._pump(sock, peer)
@@ -1101,6 +1137,7 @@ class IGTLServer(IGTLSender):
         finally:
             with self._clients_lock:
                 self._clients.pop(cid, None)
+            self._progress.pop(peer, None)
             try:
                 sock.close()
             except OSError:
