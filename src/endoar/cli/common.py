@@ -71,4 +71,5 @@ def fail(message: str, code: int = EXIT_BAD_INPUT) -> None:
 
 def bad_input_types() -> tuple[type[BaseException], ...]:
     """Exceptions that mean 'the user's input is wrong' (exit 2)."""
-    return (UserError, EndoarError, FileNotFoundError, IsADirectoryError, NotADirectoryError, ValueError)
+    return (UserError, EndoarError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+            PermissionError, ValueError)

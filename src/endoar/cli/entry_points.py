@@ -5,10 +5,15 @@ Sub-apps are imported here (each keeps its heavy imports inside its commands, so
 
 from __future__ import annotations
 
+import functools
 import logging
+import math
 import sys
+import warnings
+from typing import List, Optional
 
 import typer
+import typer.main
 
 from endoar import __version__
 from endoar.cli.common import EXIT_BAD_INPUT, EXIT_FAILURE, bad_input_types, configure_logging, fail
@@ -104,6 +109,43 @@ def _register_subapps() -> None:
 _register_subapps()
 
 
+def _finite_check(callback):
+    """A parameter callback that refuses NaN / inf before any work starts, then runs the option's own callback."""
+    def check(ctx, param, value):
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise typer.BadParameter(f"expected a finite number, got {v}", ctx=ctx, param=param)
+        return callback(ctx, param, value) if callback is not None else value
+    return check
+
+
+def _walk(command):
+    if hasattr(command, "commands"):
+        for sub in command.commands.values():
+            yield from _walk(sub)
+    else:
+        yield command
+
+
+@functools.lru_cache(maxsize=1)
+def _command():
+    """The click command tree of `app`, built once, every float option checked finite (issue 11: a NaN duration
+    never ended, inf sizes tried to allocate TiB); ranges are each option's own `min` / `max`."""
+    command = typer.main.get_command(app)
+    for leaf in _walk(command):
+        for param in leaf.params:
+            annotation = getattr(getattr(param, "type_descriptor", None), "annotation", None)
+            if annotation in (float, Optional[float], List[float], Optional[List[float]]):
+                param.callback = _finite_check(param.callback)
+    return command
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Python warnings (numpy's on empty files, ...) go to the log at INFO, not to stderr: the one-line contract."""
+    logging.getLogger("py.warnings").info("%s: %s", category.__name__, message)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the typer app; user errors -> one stderr line, exit 2; others -> exit 1."""
     try:
@@ -116,8 +158,9 @@ def _main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or args[-1] in ("--help", "-h"):
         return _run_standalone(args)  # help text is the one multi-line answer users ask for
+    warnings.showwarning = _show_warning
     try:
-        result = app(args=args, standalone_mode=False)
+        result = _command().main(args=args, prog_name="endoar", standalone_mode=False)
         if isinstance(result, int) and result:
             return result
     except typer.Exit as exc:
