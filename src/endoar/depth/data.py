@@ -56,6 +56,7 @@ __all__ = [
     "SyntheticImages",
     "RealDomainImages",
     "real_sinus_frames",
+    "field_of_view_square",
     "default_real_dir",
     "load_real_frame",
     "sample_rng",
@@ -401,6 +402,16 @@ def _field_of_view(path: Path, img: np.ndarray, reduce: int) -> np.ndarray:
     return img.max(axis=2) > 12
 
 
+def field_of_view_square(fov: np.ndarray, what="image") -> tuple[int, int, int]:
+    """(x0, y0, side) px: the square centred on the field of view's bounding box that holds it (may overhang)."""
+    ys, xs = np.nonzero(fov)
+    if xs.size == 0:
+        raise DataError(f"{what}: empty field of view")
+    cx, cy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
+    side = int(math.ceil(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1))
+    return int(round(cx - side / 2.0)), int(round(cy - side / 2.0)), side
+
+
 def load_real_frame(path, size) -> tuple[np.ndarray, np.ndarray]:
     """A real frame cropped to a square around its circular field of view and resized.
 
@@ -428,12 +439,7 @@ def load_real_frame(path, size) -> tuple[np.ndarray, np.ndarray]:
     img = probe if reduce == 8 else cv2.imread(str(path), flag)
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     fov = _field_of_view(path, img, reduce)
-    ys, xs = np.nonzero(fov)
-    if xs.size == 0:
-        raise DataError(f"{path}: empty field of view")
-    cx, cy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
-    side = int(math.ceil(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1))
-    x0, y0 = int(round(cx - side / 2.0)), int(round(cy - side / 2.0))
+    x0, y0, side = field_of_view_square(fov, path)
     pad = side
     big = cv2.copyMakeBorder(np.where(fov[..., None], img, 0).astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
     bigm = cv2.copyMakeBorder(fov.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)

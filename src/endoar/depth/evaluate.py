@@ -11,7 +11,9 @@
   Folders: a twin dataset (`endoar twin dataset`; its `endoscopic` frames are the input, the stand-in
   for real video, and pixels outside the scope's circular field stop are not scored), or a plain
   folder of `rgb/*.png` with `depth/<same name>.png` (uint16, micrometres, 0 invalid) or `.npy`
-  (float mm, NaN / <= 0 invalid), optional `mask.png` (nonzero = scored) and camera.json.
+  (float mm, NaN / <= 0 invalid), optional `mask.png` (nonzero = scored) and camera.json; other files (an
+  index.json of another format, notes) are ignored. `endoar.depth.sfm_depth.write_sfm_eval_set` writes such a
+  folder for real frames with sparse SfM depth.
   The nets run at their training size (`meta["train_size"]`) by default: frames are resized to it
   and the predicted depth resized back (bilinear) -- the networks are fully convolutional but not
   scale invariant; `resize=False` runs them at the data's size.
@@ -57,6 +59,25 @@ _SUB_KEYS = ("abs_rel", "rmse_mm", "delta1")
 
 
 # ---------------------------------------------------------------------- frames to score
+def _is_twin_dataset(root: Path) -> bool:
+    """A twin dataset is a folder whose index.json says format "endoar.twin.dataset"; any other index.json (a
+    user's own) leaves the folder to the rgb/ + depth/ layout."""
+    import json
+
+    index = root / "index.json"
+    if not index.is_file():
+        return False
+    try:
+        doc = json.loads(index.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        doc = None
+    if isinstance(doc, dict) and doc.get("format") == "endoar.twin.dataset":
+        return True
+    if (root / "rgb").is_dir() and (root / "depth").is_dir():
+        return False
+    return True  # neither layout: let the twin reader name what is wrong with index.json
+
+
 class EvalFrames:
     """Frames with ground truth: a twin dataset folder or an rgb/ + depth/ folder (see module doc).
 
@@ -82,7 +103,7 @@ class EvalFrames:
         self.twin = None
         self.camera = None
         self.mask = None
-        if (self.root / "index.json").is_file():
+        if _is_twin_dataset(self.root):
             from endoar.depth.data import field_stop_mask
             from endoar.twin.dataset import TwinDataset
 
@@ -98,7 +119,8 @@ class EvalFrames:
             self.kind = "folder"
             rgb_dir, depth_dir = self.root / "rgb", self.root / "depth"
             if not rgb_dir.is_dir() or not depth_dir.is_dir():
-                raise DataError(f"data: {self.root} is neither a twin dataset (index.json) nor a folder with rgb/ and depth/")
+                raise DataError(f"data: {self.root} is neither a twin dataset (index.json of format "
+                                "'endoar.twin.dataset') nor a folder with rgb/ and depth/")
             self._rgb = sorted(rgb_dir.glob("*.png"))
             if not self._rgb:
                 raise DataError(f"data: no rgb/*.png in {self.root}")
@@ -186,6 +208,10 @@ def build_estimator(path: str, model=None, style_model=None, backend: str = "tor
     """
     from endoar.depth.infer import PATHS, DepthEstimator, load_model
 
+    if path == "brightness":
+        from endoar.depth.shading_prior import BrightnessDepth
+
+        return BrightnessDepth(), {"model": None, "style_model": None, "train_size": None}
     if path not in PATHS:
         raise ValueError(f"path: expected one of {list(PATHS)}, got {path!r}")
     d_default, s_default = default_model_files(path)
@@ -267,7 +293,7 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
 
     Args:
         data_dir: twin dataset or rgb/ + depth/ folder.
-        path: "thesis", "fused" or "raw".
+        path: "thesis", "fused", "raw", or "brightness" (the shading baseline, `endoar.depth.shading_prior`).
         model, style_model: model files (default: the committed weights for the path).
         alignment: "none" or "median" for the top-level abs_rel / rmse_mm / delta1.
         input_style: twin style given to the network.
