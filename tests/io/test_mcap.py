@@ -319,7 +319,7 @@ def test_feature_truncated_file_gives_prefix_never_raises(tmp_path, rng):
     assert counts == sorted(counts) and counts[0] == 0 and counts[-1] == 60  # the summary is cut, data intact
 
 
-def test_feature_corrupt_chunk_returns_messages_before_it(tmp_path, rng):
+def test_feature_corrupt_chunk_is_skipped_and_later_chunks_read(tmp_path, rng):
     path = tmp_path / "c.mcap"
     samples = _samples(40, rng)
     with McapRecorder(path, flush_every=10, tf=False, compression="none") as rec:
@@ -330,8 +330,10 @@ def test_feature_corrupt_chunk_returns_messages_before_it(tmp_path, rng):
     data[mid + 5: mid + 9] = b"XXXX"  # the chunk CRC no longer matches
     path.write_bytes(bytes(data))
     got = read_tracking(path)
-    assert [s.frame_number for s in got] == list(range(100, 120))
-    with pytest.raises(DataError, match="ends early"):
+    assert [s.frame_number for s in got] == list(range(100, 120)) + list(range(130, 140))  # only chunk 3 lost
+    info = recording_info(path)
+    assert info.corrupt_chunks == 1 and info.complete and not info.truncated and info.n_messages == 30
+    with pytest.raises(DataError, match="corrupt chunk"):
         read_tracking(path, strict=True)
 
 

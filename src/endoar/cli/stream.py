@@ -32,6 +32,9 @@ def convert(
 ) -> None:
     """Convert tracking recordings between MCAP, PLUS sequence files and TUM trajectories.
 
+    Refuses (exit 2) an input holding a non-rigid pose (flagged INVALID: scaled, sheared, last row not
+    0 0 0 1) rather than dropping the scale; TUM output leaves out samples whose tool is not OK (n_written).
+
     JSON keys: in_path, out_path, in_format, out_format, n_samples, n_written, tools.
     """
     from endoar.io.convert import convert as do_convert
@@ -74,7 +77,11 @@ def replay(
 ) -> None:
     """Replay a recording as a live Source (MCAP natively; PLUS/TUM via conversion) and summarise it.
 
-    JSON keys: n_samples, duration_s, rate_hz, tools {tool: {status: count}}, source.
+    Poses that are not rigid are counted as INVALID. An MCAP file is recovered chunk by chunk: corrupt chunks
+    are skipped, a torn end stops the replay there.
+
+    JSON keys: n_samples, duration_s, rate_hz, tools {tool: {status: count}}, source, truncated (the file ends
+    early: killed recorder, partial copy), corrupt_chunks (damaged chunks skipped; the others were replayed).
     """
     from endoar.io.convert import read_tracking_any, tracking_format
     from endoar.io.mcap import McapReplay
@@ -93,13 +100,16 @@ def replay(
         if fmt == "mcap":
             with McapReplay(recording, topics=["/tracking"], speed=speed) as source:
                 result = _summarise(source, forward=server.write if server else None)
+            integrity = {"truncated": source.truncated, "corrupt_chunks": source.corrupt_chunks}
         else:
-            samples = read_tracking_any(recording)
+            samples = read_tracking_any(recording)  # PLUS/TUM readers refuse a truncated or corrupt file
             result = _summarise(_paced(samples, speed), forward=server.write if server else None)
+            integrity = {"truncated": False, "corrupt_chunks": 0}
     finally:
         if server is not None:
             server.close()
     result["source"] = fmt
+    result.update(integrity)
     emit(result, as_json, title="replay")
 
 

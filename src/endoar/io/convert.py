@@ -11,6 +11,11 @@ What travels:
 - TUM holds one tool and no status: pass `tool` (or the input must hold exactly one); samples where that tool
   is not OK are left out. TUM stores 9 decimals of seconds and mm and a quaternion: a TUM round trip is
   exact to ~1e-9 mm / 1e-9 rad, not bit-exact. Tools read from TUM are named `tool` (or the given name).
+
+Non-rigid poses: every pose read from PLUS and MCAP goes through `ToolPose`, whose one rigid check
+(`endoar.geometry.transforms.rigid_error` > `RIGID_TOLERANCE`: rotation not orthonormal, det not +1, last row
+not 0 0 0 1) flags it INVALID. `convert` refuses an input holding any INVALID pose of the tools it would write
+(DataError, CLI exit 2) rather than write a TUM quaternion that drops the scale, or pass the matrix on.
 """
 
 from __future__ import annotations
@@ -23,13 +28,14 @@ from typing import Sequence
 import numpy as np
 
 from endoar.errors import DataError
+from endoar.geometry.transforms import RIGID_TOLERANCE, rigid_error
 from endoar.io.plus import read_plus, write_plus
 from endoar.io.text import read_tum, write_tum
-from endoar.streams.records import ToolPose, TrackingSample
+from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ConversionResult", "convert", "read_tracking_any", "write_tracking_any", "tracking_format"]
+__all__ = ["ConversionResult", "convert", "read_tracking_any", "write_tracking_any", "tracking_format", "refuse_invalid"]
 
 _DEFAULT_TUM_TOOL = "tool"
 
@@ -95,6 +101,26 @@ def _select(samples: list[TrackingSample], tool: str | None, what: str) -> list[
         return samples
     _only_tool(samples, tool, what)
     return [TrackingSample(s.t_ns, s.frame_number, {tool: s.pose(tool)}, s.device_time_s) for s in samples]
+
+
+def refuse_invalid(samples: Sequence[TrackingSample], what: str, tool: str | None = None) -> None:
+    """DataError if any pose (of `tool`, or of every tool) is INVALID: a non-rigid matrix in the file.
+
+    The message gives how many samples are affected and the first one (frame, tool, rigid error).
+    """
+    n_bad, first = 0, None
+    for i, s in enumerate(samples):
+        bad = [(name, p) for name, p in s.tools.items()
+               if p.status is ToolStatus.INVALID and (tool is None or name == tool)]
+        if bad:
+            n_bad += 1
+            if first is None:
+                first = (i, s.frame_number, bad[0][0], rigid_error(bad[0][1].tracker_from_tool))
+    if n_bad:
+        i, fn, name, err = first
+        raise DataError(f"{what}: {n_bad} of {len(samples)} samples hold a non-rigid pose (INVALID; first: sample "
+                        f"{i}, frame {fn}, tool {name!r}, rigid error {err:.3g} > {RIGID_TOLERANCE:g}); "
+                        f"convert refuses non-rigid input")
 
 
 def read_tracking_any(path, *, tool: str | None = None, reference: str | None = None,
@@ -188,7 +214,8 @@ def convert(in_path, out_path, tool: str | None = None, reference: str | None = 
         ConversionResult.
 
     Raises:
-        DataError: unknown suffix, same format in and out, unreadable input, existing output, TUM ambiguity.
+        DataError: unknown suffix, same format in and out, unreadable input, existing output, TUM ambiguity,
+            a non-rigid (INVALID) pose in the input (`refuse_invalid`).
     """
     fin, fout = tracking_format(in_path), tracking_format(out_path)
     if fin == fout:
@@ -203,6 +230,7 @@ def convert(in_path, out_path, tool: str | None = None, reference: str | None = 
             video = seq.video_frames()
     else:
         samples = read_tracking_any(in_path, tool=tool if fin == "tum" else None)
+    refuse_invalid(samples, str(in_path), tool if fin != "tum" else None)
     out_reference = reference if fout in ("mha", "nrrd") else None
     n_written, tools = write_tracking_any(out_path, samples, tool=tool, reference=out_reference,
                                           overwrite=True, video=video)

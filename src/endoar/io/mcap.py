@@ -13,9 +13,12 @@ with a JSON-Schema (`jsonschema` encoding), so Foxglove Studio opens the file di
 Crash safety: the MCAP summary is only written at `close()`. The recorder therefore writes small chunks and
 finishes + flushes the current chunk to the OS every `flush_interval_s` (0.5 s) or `flush_every` messages,
 whichever comes first, so a SIGKILL loses at most the messages since the last flush. The reader streams
-the file record by record (no summary, no footer needed) and stops cleanly at the first truncated or
-corrupt record, returning everything before it. Memory is bounded by one chunk (`chunk_size`) plus a few
-bytes of index per chunk; nothing else accumulates.
+the file record by record (no summary, no footer needed) and recovers chunk by chunk: a chunk that fails
+its CRC or does not decompress is skipped and counted (`corrupt_chunks`), the chunks after it are read
+(their channels come from the summary of a closed file, or from the `endoar.channels` metadata record the
+recorder writes outside chunks); a torn end stops the stream with everything before it (`truncated`).
+Memory is bounded by one chunk plus a few bytes of index per chunk; every size a file claims is checked
+against the input limits below (MAX_CHUNK_BYTES ..., docs/security_files.md) before anything is allocated.
 
 Log times are the records' `t_ns` (host monotonic clock, ns); the `endoar.clock` metadata record holds
 the wall-clock offset at the start of the recording.
@@ -29,7 +32,9 @@ import json
 import logging
 import math
 import os
+import re
 import struct
+import zlib
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -485,6 +490,10 @@ class McapRecorder:
         cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         self._channels[topic] = (cid, schema_name)
         self._sequence[topic] = 0
+        # The channel record lives in the chunk being built; a copy of the whole table goes in a metadata record
+        # (written outside chunks, before that chunk), so the reader can decode later chunks if this one is damaged.
+        self._writer.add_metadata(_CHANNEL_TABLE, {str(c): json.dumps([t, "json", n])
+                                                   for t, (c, n) in self._channels.items()})
         return cid
 
     def _flush_locked(self) -> None:
@@ -750,6 +759,7 @@ class RecordingInfo:
     complete: bool  # footer present: the recording was closed
     truncated: bool  # stopped at a torn or corrupt record
     metadata: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+    corrupt_chunks: int = 0  # damaged chunks skipped (the chunks after them were read)
 
     @property
     def duration_s(self) -> float:
@@ -768,56 +778,297 @@ class RecordingInfo:
             "duration_s": self.duration_s,
             "complete": self.complete,
             "truncated": self.truncated,
+            "corrupt_chunks": self.corrupt_chunks,
             "metadata": {k: dict(v) for k, v in self.metadata.items()},
         }
 
 
-class _Truncated(Exception):
-    def __init__(self, wanted: int, got: int, offset: int) -> None:
-        super().__init__(f"needed {wanted} bytes at offset {offset}, the file has {got}")
-        self.at_record_boundary = wanted == 1 and got == 0  # EOF where the next record's opcode would be
+# Input limits (docs/security_files.md). A crafted file must not exhaust memory or CPU: every size the file
+# claims is checked against these before anything is allocated, decompression is bounded, and going over
+# a limit is a DataError (one line, CLI exit 2), never a MemoryError or a minutes-long loop.
+MAX_RECORD_BYTES = 256 << 20  # one record read into memory (a chunk, or a message outside chunks)
+MAX_CHUNK_BYTES = 256 << 20  # one chunk, decompressed, absolute
+CHUNK_FREE_BYTES = 64 << 20  # a chunk may always expand to this much ...
+MAX_CHUNK_RATIO = 1000  # ... and beyond it to at most this many times its compressed size
+FILE_FREE_BYTES = 512 << 20  # all chunks of a file together may expand to this much ...
+MAX_FILE_RATIO = 1000  # ... and beyond it to at most this many times the file size
+MESSAGES_FREE = 200_000  # messages in a file: at most this many ...
+BYTES_PER_MESSAGE = 16  # ... or one per this many bytes of file, whichever is more
+_ZSTD_MAX_WINDOW = 1 << 27  # zstd's default decoder window limit (128 MiB), set explicitly
+
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OPS_SKIPPED = {0x07, 0x08, 0x09, 0x0A, 0x0B, 0x0D, 0x0E}  # indexes, attachments, statistics, summary offsets
+_RESYNC_BYTES = re.compile(b"[\\x06\\x0f]")
+_CHANNEL_TABLE = "endoar.channels"  # metadata record: the channel table, outside chunks (recovery of later chunks)
 
 
-class _StrictStream:
-    """File wrapper whose read(n) returns exactly n bytes or raises _Truncated (mcap's reader accepts short reads)."""
+class _Corrupt(Exception):
+    """A record whose content does not parse or does not match its CRC."""
 
-    def __init__(self, f) -> None:
-        self._f = f
 
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
-        if n is not None and n >= 0 and len(data) != n:
-            raise _Truncated(n, len(data), self._f.tell() - len(data))
+class _Cursor:
+    """Bounded little-endian reader over a bytes-like object; running past `end` raises _Corrupt."""
+
+    __slots__ = ("buf", "pos", "end")
+
+    def __init__(self, buf, pos: int = 0, end: int | None = None) -> None:
+        self.buf, self.pos, self.end = buf, pos, len(buf) if end is None else end
+
+    def take(self, n: int):
+        if n < 0 or self.pos + n > self.end:
+            raise _Corrupt(f"field of {n} bytes runs past its record ({self.end - self.pos} left)")
+        out = self.buf[self.pos: self.pos + n]
+        self.pos += n
+        return out
+
+    def num(self, fmt: str, size: int) -> int:
+        if self.pos + size > self.end:
+            raise _Corrupt(f"record ends inside a {size}-byte field")
+        (v,) = struct.unpack_from(fmt, self.buf, self.pos)
+        self.pos += size
+        return v
+
+    def u16(self) -> int:
+        return self.num("<H", 2)
+
+    def u32(self) -> int:
+        return self.num("<I", 4)
+
+    def u64(self) -> int:
+        return self.num("<Q", 8)
+
+    def text(self) -> str:
+        raw = self.take(self.u32())
+        try:
+            return bytes(raw).decode("utf-8")
+        except UnicodeDecodeError:
+            raise _Corrupt("string is not UTF-8") from None
+
+    def mapping(self) -> dict[str, str]:
+        n = self.u32()
+        sub = _Cursor(self.buf, self.pos, self.pos + n)
+        if sub.end > self.end:
+            raise _Corrupt(f"map of {n} bytes runs past its record")
+        out = {}
+        while sub.pos < sub.end:
+            k = sub.text()
+            out[k] = sub.text()
+        self.pos = sub.end
+        return out
+
+
+@dataclass(frozen=True)
+class _Channel:
+    topic: str
+    encoding: str
+    schema_id: int
+    schema_name: str | None = None  # known directly (endoar.channels table) or looked up by schema_id
+
+
+def _decompress(compression: str, data, limit: int):
+    """Decompress a chunk's records, producing at most `limit + 1` bytes (so `> limit` means "too big")."""
+    if compression == "":
         return data
-
-    def tell(self) -> int:
-        return self._f.tell()
-
-
-def _reader_errors() -> tuple:
-    mcap = _mcap()
-    errs: list = [_Truncated, mcap.exceptions.McapError, struct.error, EOFError, ValueError, RuntimeError,
-                  UnicodeDecodeError, KeyError, IndexError, OverflowError]
-    try:
+    if compression == "zstd":
         import zstandard
 
-        errs.append(zstandard.ZstdError)
-    except (ImportError, AttributeError):  # pragma: no cover
-        pass
-    return tuple(errs)
+        buf = bytearray(limit + 1)  # the claim was checked against the limits: one allocation, no regrowth
+        view, got = memoryview(buf), 0
+        try:
+            dctx = zstandard.ZstdDecompressor(max_window_size=_ZSTD_MAX_WINDOW)
+            with dctx.stream_reader(data) as reader:
+                while got <= limit:
+                    n = reader.readinto(view[got: got + (1 << 20)])
+                    if not n:
+                        break
+                    got += n
+        except zstandard.ZstdError as exc:
+            raise _Corrupt(f"zstd: {exc}") from None
+        return view[:got]
+    if compression == "lz4":
+        import lz4.frame
+
+        try:
+            return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data), max_length=limit + 1)
+        except RuntimeError as exc:
+            raise _Corrupt(f"lz4: {exc}") from None
+    raise _Corrupt(f"unknown chunk compression {compression[:20]!r}")
+
+
+class _Scanner:
+    """Walk an MCAP file record by record, recovering chunk by chunk.
+
+    A chunk that does not decompress, fails its CRC or holds malformed records is skipped and counted
+    (`corrupt_chunks`); a record header that cannot be right (unknown opcode, length past the end) starts a
+    resynchronisation: the next position that holds a self-consistent chunk header. Only when nothing valid
+    follows is the file taken as truncated there.
+    """
+
+    def __init__(self, path: Path, f, size: int, status: dict, strict: bool) -> None:
+        self.path, self.f, self.size, self.status, self.strict = path, f, size, status, strict
+        self.chunk_budget_total = max(FILE_FREE_BYTES, MAX_FILE_RATIO * size)
+        self.message_budget = max(MESSAGES_FREE, size // BYTES_PER_MESSAGE)
+        self.decompressed = 0
+        self.messages = 0
+
+    # -- low level --------------------------------------------------------------------------------------------
+    def read(self, offset: int, n: int) -> bytes:
+        self.f.seek(offset)
+        return self.f.read(n)
+
+    def corrupt(self, offset: int, why: str) -> None:
+        self.status["corrupt_chunks"] += 1
+        if self.strict:
+            raise DataError(f"{self.path}: corrupt chunk at offset {offset} ({why})")
+        logger.warning("%s: corrupt record at offset %d skipped (%s)", self.path, offset, why)
+
+    def chunk_header_ok(self, q: int) -> bool:
+        """Cheap check that a chunk record starts at q: its two length fields agree and the compression is known."""
+        head = self.read(q, 9 + 32)
+        if len(head) < 41 or head[0] != _OP_CHUNK:
+            return False
+        length = struct.unpack_from("<Q", head, 1)[0]
+        if length < 40 or q + 9 + length > self.size:
+            return False
+        clen = struct.unpack_from("<I", head, 9 + 28)[0]
+        if clen > 8:
+            return False
+        rest = self.read(q + 41, clen + 8)
+        if len(rest) < clen + 8 or rest[:clen] not in (b"", b"zstd", b"lz4"):
+            return False
+        return struct.unpack_from("<Q", rest, clen)[0] == length - 40 - clen
+
+    def resync(self, start: int) -> int | None:
+        """First offset >= start where a self-consistent chunk header or the data-end record starts, else None."""
+        block = 1 << 20
+        q = start
+        while q < self.size:
+            window = self.read(q, block)
+            for m in _RESYNC_BYTES.finditer(window):
+                h, byte = m.start(), window[m.start()]
+                if byte == _OP_CHUNK and self.chunk_header_ok(q + h):
+                    return q + h
+                if byte == _OP_DATA_END and q + h + 13 <= self.size and self.read(q + h + 1, 8) == struct.pack("<Q", 4):
+                    return q + h
+            q += block
+        return None
+
+    # -- chunks -----------------------------------------------------------------------------------------------
+    def chunk_records(self, body: bytes, offset: int):
+        """The decompressed, CRC-checked records of a chunk; _Corrupt if damaged, DataError over a limit."""
+        cur = _Cursor(body)
+        cur.u64(), cur.u64()  # message start / end time
+        declared = cur.u64()
+        crc = cur.u32()
+        compression = cur.text()
+        n = cur.u64()
+        if n != cur.end - cur.pos:
+            raise _Corrupt(f"records length {n} does not match the chunk record ({cur.end - cur.pos} bytes)")
+        data = memoryview(body)[cur.pos: cur.end]
+        allowed = min(MAX_CHUNK_BYTES, max(CHUNK_FREE_BYTES, MAX_CHUNK_RATIO * len(body)),
+                      self.chunk_budget_total - self.decompressed)
+        if declared > allowed:
+            if declared > MAX_CHUNK_BYTES or declared > max(CHUNK_FREE_BYTES, MAX_CHUNK_RATIO * len(body)):
+                raise DataError(f"{self.path}: chunk at offset {offset} claims {declared} bytes uncompressed from "
+                                f"{len(body)} (limit {min(MAX_CHUNK_BYTES, max(CHUNK_FREE_BYTES, MAX_CHUNK_RATIO * len(body)))}"
+                                f" bytes per chunk); crafted or corrupt, refused")
+            raise DataError(f"{self.path}: chunks decompress to more than {self.chunk_budget_total} bytes in all "
+                            f"(limit: max({FILE_FREE_BYTES}, {MAX_FILE_RATIO} x the file's {self.size} bytes)); refused")
+        out = _decompress(compression, data, declared)
+        self.decompressed += len(out)
+        if len(out) != declared:
+            raise _Corrupt(f"decompresses to {'more than ' if len(out) > declared else ''}"
+                           f"{min(len(out), declared + 1) - (1 if len(out) > declared else 0)} bytes, "
+                           f"the header says {declared}")
+        if crc != 0 and zlib.crc32(out) != crc:
+            raise _Corrupt("CRC of the uncompressed records does not match")
+        return out
+
+    def count_message(self) -> None:
+        self.messages += 1
+        if self.messages > self.message_budget:
+            raise DataError(f"{self.path}: more than {self.message_budget} messages (limit: max({MESSAGES_FREE}, "
+                            f"one per {BYTES_PER_MESSAGE} bytes of the file's {self.size}); refused")
+
+
+def _parse_schema(cur: _Cursor) -> tuple[int, str]:
+    sid = cur.u16()
+    name = cur.text()
+    cur.text()  # encoding
+    cur.take(cur.u32())  # schema data
+    return sid, name
+
+
+def _parse_channel(cur: _Cursor) -> tuple[int, _Channel]:
+    cid = cur.u16()
+    sid = cur.u16()
+    topic = cur.text()
+    enc = cur.text()
+    cur.mapping()
+    return cid, _Channel(topic, enc, sid)
+
+
+def _parse_message(cur: _Cursor) -> tuple[int, int, int, bytes]:
+    cid = cur.u16()
+    seq = cur.u32()
+    log_time = cur.u64()
+    cur.u64()  # publish time
+    return cid, seq, log_time, bytes(cur.take(cur.end - cur.pos))
+
+
+def _read_summary_channels(scan: _Scanner, schemas: dict, channels: dict) -> None:
+    """Channels and schemas of a closed file's summary section, so that chunks after a corrupt one still decode."""
+    size = scan.size
+    if size < 8 + 9 + 20 + 8:
+        return
+    tail = scan.read(size - 37, 37)
+    if len(tail) != 37 or tail[29:] != _MCAP_MAGIC or tail[0] != _OP_FOOTER or struct.unpack_from("<Q", tail, 1)[0] != 20:
+        return
+    start = struct.unpack_from("<Q", tail, 9)[0]
+    end = size - 37
+    if not 8 <= start < end or end - start > MAX_RECORD_BYTES:
+        return
+    blob = scan.read(start, end - start)
+    pos, found_s, found_c = 0, {}, {}
+    try:
+        while pos + 9 <= len(blob):
+            op, length = struct.unpack_from("<BQ", blob, pos)
+            if pos + 9 + length > len(blob):
+                return
+            cur = _Cursor(blob, pos + 9, pos + 9 + length)
+            if op == _OP_SCHEMA:
+                sid, name = _parse_schema(cur)
+                found_s[sid] = name
+            elif op == _OP_CHANNEL:
+                cid, ch = _parse_channel(cur)
+                found_c[cid] = ch
+            pos += 9 + length
+    except _Corrupt:
+        return
+    schemas.update(found_s)
+    channels.update(found_c)
+
+
+def _channel_table(meta: Mapping[str, str]) -> dict[int, _Channel]:
+    out = {}
+    for k, v in meta.items():
+        try:
+            topic, enc, schema_name = json.loads(v)
+            out[int(k)] = _Channel(str(topic), str(enc), -1, str(schema_name))
+        except (ValueError, TypeError):
+            continue
+    return out
 
 
 def _iter(path, topics, strict: bool, status: dict) -> Iterator[RecordedMessage]:
-    mcap = _mcap()
-    from mcap.records import Channel, Footer, Message, Metadata, Schema
-
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: file not found")
     wanted = None if topics is None else {topics} if isinstance(topics, str) else set(topics)
-    status.update(complete=False, truncated=False, n=0, metadata={})
-    errors = _reader_errors()
+    status.update(complete=False, truncated=False, corrupt_chunks=0, skipped_messages=0, n=0, metadata={})
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
         head = f.read(len(_MCAP_MAGIC))
         if head != _MCAP_MAGIC:
             if len(head) < len(_MCAP_MAGIC) and _MCAP_MAGIC.startswith(head):
@@ -827,65 +1078,157 @@ def _iter(path, topics, strict: bool, status: dict) -> Iterator[RecordedMessage]
                 logger.warning("%s: empty recording (%d bytes, killed before the header?)", path, len(head))
                 return
             raise DataError(f"{path}: not an MCAP file (magic {head[:8]!r})")
-        f.seek(0)
-        reader = mcap.stream_reader.StreamReader(_StrictStream(f), validate_crcs=True, record_size_limit=1 << 31)
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        footer_seen = False
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        raise DataError(f"{path}: message on unknown channel {rec.channel_id}")
-                    if wanted is not None and ch.topic not in wanted:
+        scan = _Scanner(path, f, size, status, strict)
+        schemas: dict[int, str] = {}
+        channels: dict[int, _Channel] = {}
+        _read_summary_channels(scan, schemas, channels)
+
+        def message(cid: int, seq: int, log_time: int, data: bytes) -> RecordedMessage | None:
+            scan.count_message()
+            ch = channels.get(cid)
+            if ch is None:
+                if status["corrupt_chunks"] == 0:
+                    raise DataError(f"{path}: message on unknown channel {cid}")
+                status["skipped_messages"] += 1  # its channel was defined in a corrupt chunk
+                return None
+            if wanted is not None and ch.topic not in wanted:
+                return None
+            name = ch.schema_name if ch.schema_name is not None else schemas.get(ch.schema_id, "")
+            if ch.encoding == "json":
+                try:
+                    payload = json.loads(data)
+                except ValueError as exc:
+                    raise DataError(f"{path}: topic {ch.topic!r} seq {seq}: bad JSON ({exc})") from None
+                return RecordedMessage(ch.topic, name, log_time, payload, seq)
+            return RecordedMessage(ch.topic, name, log_time, None, seq, data)
+
+        pos = len(_MCAP_MAGIC)
+        why_end = None
+        while True:
+            hdr = scan.read(pos, 9)
+            if len(hdr) < 9:
+                why_end = ("no footer: the recording was not closed (killed?)" if not hdr
+                           else f"torn record header at offset {pos}")
+                break
+            op, length = struct.unpack("<BQ", hdr)
+            body_at = pos + 9
+            known = op in (_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA,
+                           _OP_DATA_END) or op in _OPS_SKIPPED or op >= 0x80
+            if not known or length > size - body_at:
+                nxt = scan.resync(pos + 1)
+                if nxt is None:
+                    why_end = (f"record at offset {pos} runs past the end of the file" if known
+                               else f"unreadable record at offset {pos} (opcode {op:#04x})")
+                    break
+                scan.corrupt(pos, f"opcode {op:#04x}, length {length}; resumed at offset {nxt}")
+                pos = nxt
+                continue
+            if op in _OPS_SKIPPED or op >= 0x80 or op == _OP_HEADER:
+                pos = body_at + length
+                continue
+            if length > MAX_RECORD_BYTES:
+                raise DataError(f"{path}: record at offset {pos} is {length} bytes (limit {MAX_RECORD_BYTES}); refused")
+            body = scan.read(body_at, length)
+            cur = _Cursor(body)
+            try:
+                if op == _OP_CHUNK:
+                    try:
+                        data = scan.chunk_records(body, pos)
+                    except _Corrupt as exc:
+                        lengths_agree = scan.chunk_header_ok(pos)
+                        nxt = body_at + length if lengths_agree else scan.resync(pos + 1)
+                        scan.corrupt(pos, str(exc))
+                        if nxt is None:
+                            why_end = f"nothing readable after the corrupt chunk at offset {pos}"
+                            break
+                        pos = nxt
                         continue
-                    sch = schemas.get(ch.schema_id)
-                    name = sch.name if sch is not None else ""
-                    if ch.message_encoding == "json":
-                        try:
-                            payload = json.loads(rec.data)
-                        except ValueError as exc:
-                            raise DataError(f"{path}: topic {ch.topic!r} seq {rec.sequence}: bad JSON ({exc})") from None
-                        msg = RecordedMessage(ch.topic, name, rec.log_time, payload, rec.sequence)
+                    inner, icur = 0, None
+                    view = memoryview(data)
+                    try:
+                        while inner < len(data):
+                            if inner + 9 > len(data):
+                                raise _Corrupt("torn record inside the chunk")
+                            iop, ilen = struct.unpack_from("<BQ", view, inner)
+                            if ilen > len(data) - inner - 9:
+                                raise _Corrupt(f"record inside the chunk runs past it (length {ilen})")
+                            icur = _Cursor(view, inner + 9, inner + 9 + ilen)
+                            if iop == _OP_MESSAGE:
+                                msg = message(*_parse_message(icur))
+                                if msg is not None:
+                                    status["n"] += 1
+                                    yield msg
+                            elif iop == _OP_CHANNEL:
+                                cid, ch = _parse_channel(icur)
+                                channels[cid] = ch
+                            elif iop == _OP_SCHEMA:
+                                sid, name = _parse_schema(icur)
+                                schemas[sid] = name
+                            elif iop < 0x80:
+                                raise _Corrupt(f"opcode {iop:#04x} inside a chunk")
+                            inner += 9 + ilen
+                    except _Corrupt as exc:
+                        scan.corrupt(pos, str(exc))
+                    finally:
+                        data = view = icur = None  # free this chunk before the next is decompressed
+                elif op == _OP_MESSAGE:
+                    msg = message(*_parse_message(cur))
+                    if msg is not None:
+                        status["n"] += 1
+                        yield msg
+                elif op == _OP_CHANNEL:
+                    cid, ch = _parse_channel(cur)
+                    channels[cid] = ch
+                elif op == _OP_SCHEMA:
+                    sid, name = _parse_schema(cur)
+                    schemas[sid] = name
+                elif op == _OP_METADATA:
+                    name = cur.text()
+                    meta = cur.mapping()
+                    if name == _CHANNEL_TABLE:
+                        for cid, ch in _channel_table(meta).items():
+                            channels.setdefault(cid, ch)
                     else:
-                        msg = RecordedMessage(ch.topic, name, rec.log_time, None, rec.sequence, bytes(rec.data))
-                    status["n"] += 1
-                    yield msg
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Metadata):
-                    status["metadata"][rec.name] = dict(rec.metadata)
-                elif isinstance(rec, Footer):
-                    footer_seen = True
-            status["complete"] = True  # footer and closing magic read
-        except DataError:
-            raise
-        except errors as exc:
+                        status["metadata"][name] = meta
+                elif op == _OP_FOOTER:
+                    if scan.read(body_at + length, len(_MCAP_MAGIC)) == _MCAP_MAGIC:
+                        status["complete"] = True
+                    else:
+                        why_end = "footer without the closing magic"
+                    break
+            except _Corrupt as exc:
+                scan.corrupt(pos, str(exc))
+            pos = body_at + length
+        if why_end is not None:
             status["truncated"] = True
-            if isinstance(exc, _Truncated) and exc.at_record_boundary and not footer_seen:
-                why = "no footer: the recording was not closed (killed?)"
-            else:
-                why = f"torn or corrupt record: {type(exc).__name__}: {exc}"
             if strict:
-                raise DataError(f"{path}: recording ends early ({why})") from None
-            logger.warning("%s: recording ends early (%s); returning the %d messages before it", path, why, status["n"])
+                raise DataError(f"{path}: recording ends early ({why_end})")
+            logger.warning("%s: recording ends early (%s); returning the %d messages before it", path, why_end, status["n"])
+        if status["corrupt_chunks"]:
+            logger.warning("%s: %d corrupt chunk(s) skipped; %d messages read, %d on lost channels skipped", path,
+                           status["corrupt_chunks"], status["n"], status["skipped_messages"])
 
 
-def iter_messages(path, topics: Iterable[str] | str | None = None, *, strict: bool = False) -> Iterator[RecordedMessage]:
+def iter_messages(path, topics: Iterable[str] | str | None = None, *, strict: bool = False,
+                  status: dict | None = None) -> Iterator[RecordedMessage]:
     """Stream the messages of an MCAP file in file (write) order, tolerating a missing summary/footer.
+
+    Recovery is chunk by chunk: a corrupt chunk (bad CRC, undecodable, malformed records) is skipped and the
+    chunks after it are read; a torn end stops the stream with everything before it.
 
     Args:
         path: .mcap file, complete or cut short (a killed recorder, a partial copy).
         topics: only these topics (default all).
-        strict: raise DataError at a truncated/corrupt end instead of logging a warning and stopping.
+        strict: raise DataError at a truncated end or a corrupt chunk instead of logging a warning.
+        status: if a dict, filled while streaming with `complete` (footer read), `truncated` (the file ends
+            early), `corrupt_chunks` (damaged records skipped), `skipped_messages` (messages whose channel was
+            lost with a corrupt chunk) and `n` (messages yielded).
 
     Raises:
-        DataError: not a file, not MCAP, a message on an unknown channel, bad JSON (or truncation if strict).
+        DataError: not a file, not MCAP, a message on an unknown channel, bad JSON, a size over the input limits
+            (`MAX_CHUNK_BYTES` ...; docs/security_files.md), or truncation/corruption if strict.
     """
-    return _iter(path, topics, strict, {})
+    return _iter(path, topics, strict, {} if status is None else status)
 
 
 def recording_info(path) -> RecordingInfo:
@@ -900,7 +1243,8 @@ def recording_info(path) -> RecordingInfo:
         first = m.t_ns if first is None else min(first, m.t_ns)
         last = m.t_ns if last is None else max(last, m.t_ns)
     return RecordingInfo(str(path), sum(counts.values()), counts, schemas, first, last,
-                         bool(status.get("complete")), bool(status.get("truncated")), status.get("metadata", {}))
+                         bool(status.get("complete")), bool(status.get("truncated")), status.get("metadata", {}),
+                         int(status.get("corrupt_chunks", 0)))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -1084,6 +1428,7 @@ class McapReplay:
         if self.rebase and speed is None:
             raise DataError("rebase: needs a speed (release times are only defined when pacing)")
         self.strict = strict
+        self.status: dict = {}  # filled while iterating: complete, truncated, corrupt_chunks (see iter_messages)
         self._stop = threading.Event()
 
     def __enter__(self) -> "McapReplay":
@@ -1097,10 +1442,21 @@ class McapReplay:
         """Make a running iteration end at its next record (thread-safe)."""
         self._stop.set()
 
+    @property
+    def truncated(self) -> bool:
+        """The last iteration reached a torn end (no footer: killed recorder, partial copy)."""
+        return bool(self.status.get("truncated"))
+
+    @property
+    def corrupt_chunks(self) -> int:
+        """Corrupt chunks the last iteration skipped (the chunks after them were replayed)."""
+        return int(self.status.get("corrupt_chunks", 0))
+
     def __iter__(self) -> Iterator[TrackingSample | VideoFrame | DepthFrame | RecordedMessage]:
         self._stop.clear()
         t0 = start = None
-        for msg in iter_messages(self.path, self.topics, strict=self.strict):
+        self.status = {}
+        for msg in iter_messages(self.path, self.topics, strict=self.strict, status=self.status):
             if self._stop.is_set():
                 return
             rec = decode_message(msg)

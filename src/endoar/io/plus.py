@@ -38,6 +38,7 @@ import gzip
 import itertools
 import logging
 import math
+import mmap
 import os
 import re
 import zlib
@@ -84,8 +85,16 @@ _NRRD_TYPE_OF = {name: code for code, names in _NRRD_TYPES.items() for name in n
 _STATUS_FROM_PLUS = {"OK": ToolStatus.OK, "OUT_OF_VOLUME": ToolStatus.OUT_OF_VOLUME,
                      "OUT_OF_VIEW": ToolStatus.OUT_OF_VOLUME, "DISTORTED": ToolStatus.DISTORTED}
 _STATUS_TO_PLUS = {ToolStatus.OK: "OK", ToolStatus.MISSING: "INVALID", ToolStatus.OUT_OF_VOLUME: "OUT_OF_VOLUME",
-                   ToolStatus.DISTORTED: "DISTORTED"}
+                   ToolStatus.DISTORTED: "DISTORTED", ToolStatus.INVALID: "INVALID"}
 _IDENTITY_TEXT = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"
+_NO_PIXEL_TYPES = {"MET_OTHER", "MET_NONE"}  # PLUS tracker-only files: element size 0, no pixel data
+
+# Input limits (docs/security_files.md): checked before anything is allocated; over a limit is a DataError.
+MAX_HEADER_BYTES = 256 << 20  # the text header (~600 bytes a frame: 400,000 frames)
+MAX_LINE_BYTES = 1 << 20  # one header line
+MAX_PIXEL_BYTES = 1 << 30  # decoded pixel data of a whole file, absolute (read_plus(max_pixel_bytes=) to change)
+COMPRESSED_FREE_BYTES = 64 << 20  # compressed pixel data may always expand to this much ...
+MAX_COMPRESSION_RATIO = 250  # ... and beyond it to at most this many times its compressed size
 _BAD_NAME = re.compile(r"[\s=:#]")
 
 
@@ -169,10 +178,22 @@ def _parse_header(raw: bytes, path: Path, fmt: str) -> tuple[dict, dict, int | N
     frames: dict[int, dict[str, str]] = {}
     pos, line_no, data_offset = 0, 0, None
     n = len(raw)
+    skipped = 0
+
+    def skip(msg, *args) -> None:
+        nonlocal skipped
+        skipped += 1
+        if skipped <= 5:  # binary data read as a header would log every "line"
+            logger.warning(msg, *args)
+
     while pos < n:
-        end = raw.find(b"\n", pos)
+        if pos > MAX_HEADER_BYTES:
+            raise DataError(f"{path}: header longer than {MAX_HEADER_BYTES} bytes (limit); refused")
+        end = raw.find(b"\n", pos, pos + MAX_LINE_BYTES + 2)
         complete = end >= 0
         if not complete:
+            if n - pos > MAX_LINE_BYTES + 1:
+                raise DataError(f"{path}: header line {line_no + 1} is longer than {MAX_LINE_BYTES} bytes (limit); refused")
             end = n
         line = raw[pos:end].decode("utf-8", errors="replace").rstrip("\r")
         pos = end + 1
@@ -197,7 +218,7 @@ def _parse_header(raw: bytes, path: Path, fmt: str) -> tuple[dict, dict, int | N
                 continue
             sep = line.find(":")
             if sep <= 0:
-                logger.warning("%s: line %d has no ':' (%r), skipped", path, line_no, line[:60])
+                skip("%s: line %d has no ':' (%r), skipped", path, line_no, line[:60])
                 continue
             name = line[:sep].strip()
             value = line[sep + 2:] if line[sep + 1: sep + 2] == "=" else line[sep + 1:]
@@ -205,14 +226,14 @@ def _parse_header(raw: bytes, path: Path, fmt: str) -> tuple[dict, dict, int | N
         else:
             name, eq, value = line.partition("=")
             if not eq:
-                logger.warning("%s: line %d has no '=' (%r), skipped", path, line_no, line[:60])
+                skip("%s: line %d has no '=' (%r), skipped", path, line_no, line[:60])
                 continue
             name, value = name.strip(), value.strip()
         m = _FRAME_RE.match(name)
         if m:
             frames.setdefault(int(m.group(1)), {})[m.group(2)] = value
         elif name.startswith("Seq_Frame"):
-            logger.warning("%s: line %d: frame field without a frame number (%r), skipped", path, line_no, name)
+            skip("%s: line %d: frame field without a frame number (%r), skipped", path, line_no, name)
         else:
             fields[name] = value
             if fmt == "mha" and name == "ElementDataFile":
@@ -220,6 +241,8 @@ def _parse_header(raw: bytes, path: Path, fmt: str) -> tuple[dict, dict, int | N
                 break
     if line_no == 0:
         raise DataError(f"{path}: empty file")
+    if skipped > 5:
+        logger.warning("%s: %d header lines skipped in all", path, skipped)
     return fields, frames, data_offset
 
 
@@ -296,15 +319,22 @@ def _layout(fields: dict, fmt: str, path: Path) -> dict:
         channels = _ints(fields.get("ElementNumberOfChannels", "1"), "ElementNumberOfChannels", path)[0] if fmt == "mha" else 1
     while len(spatial) < 2:
         spatial.append(0)
+    no_pixels = math.prod(spatial) == 0 or n_frames == 0
     if fmt == "mha":
-        etype = fields.get("ElementType", "MET_UCHAR")
+        etype = fields.get("ElementType", "MET_UCHAR").strip().upper()
+        if etype in _NO_PIXEL_TYPES or (no_pixels and etype not in _MET_TYPES):
+            # PLUS tracker-only recordings: ElementType = MET_OTHER, DimSize = 0 0 N, no pixel data
+            return {"spatial": spatial, "n_frames": n_frames, "channels": max(1, channels), "dtype": None}
         if etype not in _MET_TYPES:
-            raise DataError(f"{path}: unsupported ElementType {etype!r} (expected one of {sorted(_MET_TYPES)})")
+            raise DataError(f"{path}: unsupported ElementType {etype!r} (expected one of {sorted(_MET_TYPES)}, "
+                            f"or MET_OTHER for tracking without images)")
         order = ">" if fields.get("BinaryDataByteOrderMSB", fields.get("ElementByteOrderMSB", "False")).lower() == "true" else "<"
         code = _MET_TYPES[etype]
     else:
         tname = fields.get("type", "unsigned char").lower()
         if tname not in _NRRD_TYPE_OF:
+            if no_pixels:
+                return {"spatial": spatial, "n_frames": n_frames, "channels": max(1, channels), "dtype": None}
             raise DataError(f"{path}: unsupported NRRD type {tname!r}")
         order = ">" if fields.get("endian", "little").lower() == "big" else "<"
         code = _NRRD_TYPE_OF[tname]
@@ -312,7 +342,43 @@ def _layout(fields: dict, fmt: str, path: Path) -> dict:
     return {"spatial": spatial, "n_frames": n_frames, "channels": max(1, channels), "dtype": dtype}
 
 
-def _pixel_bytes(raw: bytes, fields: dict, fmt: str, path: Path, data_offset: int | None, expected: int) -> bytes:
+def _data_file(path: Path, source: str) -> Path:
+    """The detached pixel-data file a header names, resolved only inside the header's own folder.
+
+    Raises:
+        DataError: an absolute path, a path leaving the folder (`..`, a symlink pointing out), a file list or
+            pattern (`LIST`, `%d`), or a file that is not there.
+    """
+    if source.upper().startswith("LIST") or "%" in source:
+        raise DataError(f"{path}: pixel data file lists/patterns ({source[:60]!r}) are not supported")
+    if os.path.isabs(source) or source.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", source):
+        raise DataError(f"{path}: pixel data file {source[:60]!r} is an absolute path; only a file next to the "
+                        f"header (in its folder) is read")
+    folder = path.parent.resolve()
+    target = (folder / source).resolve()
+    if folder not in target.parents:
+        raise DataError(f"{path}: pixel data file {source[:60]!r} is outside the header's folder; refused")
+    if not target.is_file():
+        raise DataError(f"{path}: pixel data file {source[:60]!r} not found next to it")
+    return target
+
+
+def _inflate(view, wbits: int, expected: int, path: Path) -> bytes:
+    """Decompress zlib/gzip `view`, producing at most `expected` bytes (more is never allocated)."""
+    out, rest = [], view
+    got = 0
+    while got < expected and len(rest):
+        d = zlib.decompressobj(wbits)
+        piece = d.decompress(rest, expected - got)
+        out.append(piece)
+        got += len(piece)
+        if not d.eof:
+            break  # output limit reached, or the stream is cut short
+        rest = d.unused_data  # gzip: a next member
+    return out[0] if len(out) == 1 else b"".join(out)
+
+
+def _pixel_bytes(raw, fields: dict, fmt: str, path: Path, data_offset: int | None, expected: int) -> bytes:
     if fmt == "mha":
         source = fields.get("ElementDataFile")
         if source is None:
@@ -329,25 +395,40 @@ def _pixel_bytes(raw: bytes, fields: dict, fmt: str, path: Path, data_offset: in
     if source in (None, "LOCAL"):
         if data_offset is None:
             raise DataError(f"{path}: no end of header found before the pixel data (truncated?)")
-        blob = raw[data_offset:]
-    else:
-        other = path.parent / source
-        if not other.is_file():
-            raise DataError(f"{path}: pixel data file {source!r} not found next to it")
-        blob = other.read_bytes()
+        return _decode_pixels(raw, data_offset, fields, encoding, path, expected)
+    other = _data_file(path, source)
+    with open(other, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            return _decode_pixels(b"", 0, fields, encoding, path, expected)
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            return _decode_pixels(data, 0, fields, encoding, path, expected)
+
+
+def _decode_pixels(raw, start: int, fields: dict, encoding: str, path: Path, expected: int) -> bytes:
+    stop = len(raw)
+    if encoding == "raw":
+        if stop - start < expected:
+            raise DataError(f"{path}: truncated pixel data: expected {expected} bytes, got {stop - start}")
+        return bytes(raw[start: start + expected])
+    size = fields.get("CompressedDataSize")
+    if encoding == "zlib" and size is not None and size.strip().isdigit() and int(size) > 0:
+        stop = min(stop, start + int(size))
+    n_in = stop - start
+    allowed = max(COMPRESSED_FREE_BYTES, MAX_COMPRESSION_RATIO * n_in)
+    if expected > allowed:
+        raise DataError(f"{path}: {n_in} bytes of compressed pixel data would expand to {expected} bytes "
+                        f"(limit: max({COMPRESSED_FREE_BYTES}, {MAX_COMPRESSION_RATIO} x the compressed size)); refused")
+    view = memoryview(raw)
     try:
-        if encoding == "zlib":
-            size = fields.get("CompressedDataSize")
-            if size is not None and size.strip().isdigit():
-                blob = blob[: int(size)]
-            blob = zlib.decompress(blob)
-        elif encoding == "gzip":
-            blob = gzip.decompress(blob)
-    except (zlib.error, OSError, EOFError) as exc:
+        blob = _inflate(view[start:stop], zlib.MAX_WBITS if encoding == "zlib" else 16 + zlib.MAX_WBITS, expected, path)
+    except zlib.error as exc:
         raise DataError(f"{path}: compressed pixel data is corrupt or truncated ({exc})") from None
+    finally:
+        view.release()
     if len(blob) < expected:
-        raise DataError(f"{path}: truncated pixel data: expected {expected} bytes, got {len(blob)}")
-    return blob[:expected]
+        raise DataError(f"{path}: compressed pixel data is corrupt or truncated: expected {expected} bytes, "
+                        f"it decodes to {len(blob)}")
+    return blob
 
 
 def _orient(images: np.ndarray, orientation: str, path: Path, is_2d: bool) -> np.ndarray:
@@ -367,26 +448,40 @@ def _orient(images: np.ndarray, orientation: str, path: Path, is_2d: bool) -> np
     return images
 
 
-def read_plus(path, reference: str | None = None) -> PlusSequence:
+def read_plus(path, reference: str | None = None, *, max_pixel_bytes: int = MAX_PIXEL_BYTES) -> PlusSequence:
     """Read a PLUS sequence file (.igs.mha / .seq.mha / .mhd / .igs.nrrd / .nrrd).
 
     Args:
         path: the file.
         reference: keep only transforms `<X>To<reference>` and name their tools `X` (default: all transforms,
             tools named `<X>To<Y>`).
+        max_pixel_bytes: refuse files whose decoded pixel data would be larger (default `MAX_PIXEL_BYTES`, 1 GiB).
+
+    Tracker-only recordings (`ElementType = MET_OTHER`, `DimSize = 0 0 N`, no pixel data, `ImageStatus =
+    INVALID`) give the tracking samples and `images = None`. A detached pixel-data file is read only from the
+    header's own folder. Poses that are not rigid (scaled, sheared, bad last row) are flagged INVALID by
+    `ToolPose` (`endoar.geometry.transforms.rigid_error` > `RIGID_TOLERANCE`).
 
     Returns:
         PlusSequence.
 
     Raises:
         DataError: missing file, wrong first line, truncated header or pixels, inconsistent DimSize/frames,
-            frame without Timestamp, malformed matrix, no transform to `reference`.
+            frame without Timestamp, malformed matrix, no transform to `reference`, a pixel-data file outside the
+            header's folder, sizes over the input limits (docs/security_files.md).
     """
     path = Path(path)
     fmt = plus_format(path)
     if not path.is_file():
         raise DataError(f"{path}: file not found")
-    raw = path.read_bytes()
+    with open(path, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise DataError(f"{path}: empty file")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as raw:  # pages in only what is read
+            return _read_plus(raw, path, fmt, reference, max_pixel_bytes)
+
+
+def _read_plus(raw, path: Path, fmt: str, reference: str | None, max_pixel_bytes: int) -> PlusSequence:
     fields, frames, data_offset = _parse_header(raw, path, fmt)
     lay = _layout(fields, fmt, path)
     n = lay["n_frames"]
@@ -466,14 +561,18 @@ def read_plus(path, reference: str | None = None) -> PlusSequence:
     spatial, c, dtype = lay["spatial"], lay["channels"], lay["dtype"]
     npix = math.prod(spatial)
     has_status = any("ImageStatus" in frames[k] for k in range(n))
-    if npix > 0 and n > 0 and not (npix == 1 and not has_status):
+    if dtype is not None and npix > 0 and n > 0 and not (npix == 1 and not has_status):
         expected = n * npix * c * dtype.itemsize
+        if expected > max_pixel_bytes:
+            raise DataError(f"{path}: the header declares {expected} bytes of pixel data ({n} frames of "
+                            f"{'x'.join(map(str, spatial))} x {c} x {dtype.itemsize} bytes), over the limit of "
+                            f"{max_pixel_bytes}; refused")
         blob = _pixel_bytes(raw, fields, fmt, path, data_offset, expected)
         arr = np.frombuffer(blob, dtype=dtype)
         w, h = spatial[0], spatial[1]
         d = spatial[2] if len(spatial) == 3 else 1
         shape = ((n, h, w) if d == 1 else (n, d, h, w)) + ((c,) if c > 1 else ())
-        images = arr.reshape(shape).astype(dtype.newbyteorder("=") if dtype.itemsize > 1 else dtype)
+        images = arr.reshape(shape).astype(dtype.newbyteorder("=") if dtype.itemsize > 1 else dtype, copy=False)
         orientation = fields.get("UltrasoundImageOrientation", fields.get("ultrasound image orientation", "MF"))
         images = _orient(images, orientation, path, is_2d=d == 1)
         images.setflags(write=False)
