@@ -137,26 +137,57 @@ def record(
 ) -> None:
     """Record tracking streams to crash-safe MCAP (readable by Foxglove; see docs/recording_format.md).
 
-    JSON keys: out, n_samples, duration_s, rate_hz, tools.
+    Nothing is destroyed: the output may not be the --source file, and with --overwrite the new recording is
+    written beside the old one and replaces it only when it is complete (a failed or interrupted run leaves the
+    old file as it was and the partial one as OUT.partial.mcap). With --source igtl, a server that never answers
+    within --duration is an error (exit 2), and no empty recording is left behind.
+
+    JSON keys: out, n_samples, duration_s, rate_hz, tools; with --source igtl also connected (a server answered),
+    reconnects, last_error.
     """
+    import os
+
     from endoar.io.mcap import McapRecorder
 
     if duration_s <= 0:
         raise UserError(f"--duration must be > 0, got {duration_s}")
-    with McapRecorder(out, overwrite=overwrite) as recorder:
-        if source == "igtl":
-            from endoar.devices.igtl import IGTLTrackerSource
+    path = None
+    if source != "igtl":
+        path = Path(source)
+        if not path.is_file():
+            raise UserError(f"--source: expected 'igtl' or a recording file, got {source!r}")
+        if out.exists() and os.path.samefile(out, path):
+            raise UserError(f"--source: {source} is the output file itself; record into another file")
+    if out.exists() and not overwrite:
+        raise UserError(f"{out}: already exists (pass --overwrite to replace it)")
+    if out.exists() and out.is_dir():
+        raise UserError(f"{out}: is a folder")
+    target = out.with_name(f"{out.stem}.partial{out.suffix}") if out.exists() else out
+    extra: dict = {}
+    try:
+        with McapRecorder(target, overwrite=target != out) as recorder:
+            if path is None:
+                from endoar.devices.igtl import IGTLTrackerSource
 
-            with IGTLTrackerSource(host, port) as src:
-                result = _summarise(src, forward=recorder.write_tracking, limit_s=duration_s)
-        else:
-            from endoar.io.convert import read_tracking_any
+                with IGTLTrackerSource(host, port) as src:
+                    result = _summarise(src, forward=recorder.write_tracking, limit_s=duration_s)
+                    extra = {"connected": src.receiver.n_connections > 0, "reconnects": src.reconnects,
+                             "last_error": src.last_error}
+            else:
+                from endoar.io.convert import read_tracking_any
 
-            path = Path(source)
-            if not path.is_file():
-                raise UserError(f"--source: expected 'igtl' or a recording file, got {source!r}")
-            result = _summarise(read_tracking_any(path), forward=recorder.write_tracking)
-    emit({"out": str(out), **result}, as_json, title="record")
+                result = _summarise(read_tracking_any(path), forward=recorder.write_tracking)
+    except BaseException:
+        if target != out:
+            logger.warning("record: the old %s is kept; the partial recording is %s", out, target)
+        raise
+    if path is None and not extra["connected"]:
+        target.unlink(missing_ok=True)  # nothing was recorded: leave no empty file behind
+        raise UserError(f"--host/--port: no OpenIGTLink server answered at {host}:{port} within {duration_s:g} s"
+                        f" ({extra['last_error'] or 'no connection'})")
+    if target != out:
+        os.replace(target, out)
+    emit({"out": str(out), **result, **extra}, as_json, title="record")
 
 
 @igtl_app.command("serve")
