@@ -172,6 +172,7 @@ def test_feature_agrees_with_scipy_align_vectors(rng):
         (np.ones((4, 3)), np.ones((4, 3)), "coincident"),
         (FIDUCIALS[:2], FIDUCIALS[:2], "at least 3"),
         (FIDUCIALS[:5], FIDUCIALS, "corresponding"),
+        (FIDUCIALS * 1e300, FIDUCIALS, r"fixed: rows \[0, 1, 2, 3, 4, 5\] lie beyond"),  # used to be "SVD did not converge"
     ],
 )
 def test_exception_degenerate(fixed, moving, match):

@@ -65,6 +65,10 @@ class PointRegistration:
         }
 
 
+#: largest coordinate accepted, mm (100 m: beyond any tracker or scanner; larger values are not mm points)
+MAX_COORDINATE_MM = 1e5
+
+
 def _check_pair(fixed, moving) -> tuple[np.ndarray, np.ndarray]:
     f = check_shape(fixed, "N 3", name="fixed", finite=False)
     m = check_shape(moving, "M 3", name="moving", finite=False)
@@ -76,6 +80,10 @@ def _check_pair(fixed, moving) -> tuple[np.ndarray, np.ndarray]:
         if not np.all(np.isfinite(arr)):
             bad = np.unique(np.nonzero(~np.isfinite(arr))[0])
             raise RegistrationError(f"{name}: contains NaN or inf at rows {bad[:10].tolist()}")
+        far = np.flatnonzero(np.abs(arr).max(axis=1) > MAX_COORDINATE_MM)
+        if far.size:
+            raise RegistrationError(f"{name}: rows {far[:10].tolist()} lie beyond {MAX_COORDINATE_MM:g} mm "
+                                    "(not points in mm?)")
     return f, m
 
 
