@@ -71,8 +71,8 @@ def _summarise(samples: Iterable, forward=None, limit_s: float | None = None) ->
 
 def replay(
     recording: Path = typer.Argument(..., help="Recording: .mcap, .igs.mha / .igs.nrrd or .tum."),
-    speed: Optional[float] = typer.Option(None, "--speed", help="Replay speed (1 = recorded); default as fast as possible."),
-    igtl_port: Optional[int] = typer.Option(None, "--igtl-port", help="Also serve the poses over OpenIGTLink on this port."),
+    speed: Optional[float] = typer.Option(None, "--speed", min=0.01, max=1000.0, help="Replay speed (1 = recorded); default as fast as possible."),
+    igtl_port: Optional[int] = typer.Option(None, "--igtl-port", min=0, max=65535, help="Also serve the poses over OpenIGTLink on this port."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Replay a recording as a live Source (MCAP natively; PLUS/TUM via conversion) and summarise it.
@@ -130,8 +130,8 @@ def record(
     out: Path = typer.Argument(..., help="Output .mcap recording."),
     source: str = typer.Option("igtl", "--source", help="igtl (a PLUS Server / OpenIGTLink peer) or a recording to re-record."),
     host: str = typer.Option("127.0.0.1", "--host", help="OpenIGTLink server host (--source igtl)."),
-    port: int = typer.Option(18944, "--port", help="OpenIGTLink server port (--source igtl)."),
-    duration_s: float = typer.Option(10.0, "--duration", help="Seconds to record."),
+    port: int = typer.Option(18944, "--port", min=1, max=65535, help="OpenIGTLink server port (--source igtl)."),
+    duration_s: float = typer.Option(10.0, "--duration", min=0.01, max=86400.0, help="Seconds to record."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -193,10 +193,10 @@ def record(
 @igtl_app.command("serve")
 def igtl_serve(
     recording: Path = typer.Argument(..., help="Recording to stream as TRANSFORM messages (.mcap, .igs.mha, .tum)."),
-    port: int = typer.Option(18944, "--port", help="TCP port (3D Slicer connects as a client)."),
+    port: int = typer.Option(18944, "--port", min=0, max=65535, help="TCP port (3D Slicer connects as a client; 0: any free port)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind (127.0.0.1 = this machine only)."),
-    speed: float = typer.Option(1.0, "--speed", help="Replay speed."),
-    wait_client_s: float = typer.Option(0.0, "--wait-client", help="Wait up to this long for a client before streaming."),
+    speed: float = typer.Option(1.0, "--speed", min=0.01, max=1000.0, help="Replay speed."),
+    wait_client_s: float = typer.Option(0.0, "--wait-client", min=0.0, max=3600.0, help="Wait up to this long for a client before streaming."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Serve a recording's poses over OpenIGTLink (Slicer: OpenIGTLinkIF client to this port).
@@ -223,11 +223,11 @@ def igtl_serve(
 @igtl_app.command("send")
 def igtl_send(
     host: str = typer.Option("127.0.0.1", "--host", help="OpenIGTLink server (e.g. 3D Slicer in server mode)."),
-    port: int = typer.Option(18944, "--port", help="Server port."),
+    port: int = typer.Option(18944, "--port", min=1, max=65535, help="Server port."),
     name: str = typer.Option(..., "--name", help="Device name (Slicer node name)."),
     transform: Optional[Path] = typer.Option(None, "--transform", help="4x4 text file to send as TRANSFORM (LPS, mm)."),
     points: Optional[Path] = typer.Option(None, "--points", help="N x 3 text file to send as POINT (LPS, mm)."),
-    timeout_s: float = typer.Option(3.0, "--timeout", help="Give up connecting after this long."),
+    timeout_s: float = typer.Option(3.0, "--timeout", min=0.01, max=600.0, help="Give up connecting after this long."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Send one TRANSFORM or POINT message to an OpenIGTLink server.
@@ -262,8 +262,8 @@ def igtl_send(
 @igtl_app.command("receive")
 def igtl_receive(
     host: str = typer.Option("127.0.0.1", "--host", help="PLUS Server / OpenIGTLink server host."),
-    port: int = typer.Option(18944, "--port", help="Server port."),
-    duration_s: float = typer.Option(5.0, "--duration", help="Seconds to listen."),
+    port: int = typer.Option(18944, "--port", min=1, max=65535, help="Server port."),
+    duration_s: float = typer.Option(5.0, "--duration", min=0.01, max=86400.0, help="Seconds to listen."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Receive TRANSFORM streams (PLUS Server or any tracker) and summarise per-tool status.
