@@ -45,11 +45,11 @@ def stability(
     path: DepthPathOpt = typer.Option(DepthPathOpt.fused, "--path",
                                       help="Depth path: thesis (style transfer + depth), fused, raw, or oracle "
                                            "(ground-truth depth + 0.1 mm noise)."),
-    trials: int = typer.Option(5, "--trials", help="Forward-backward trials (thesis: 5)."),
-    seed: int = typer.Option(0, "--seed", help="Phantom and noise seed."),
+    trials: int = typer.Option(5, "--trials", min=1, max=50, help="Forward-backward trials (thesis: 5)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Phantom and noise seed."),
     size: str = typer.Option("128x128", "--size", help="Image size WIDTHxHEIGHT, px (128x128: < 1 min on 2 cores)."),
-    amplitude_mm: float = typer.Option(3.0, "--amplitude", help="Forward travel per cycle, mm."),
-    cycles: int = typer.Option(1, "--cycles", help="Forward-backward cycles per trial."),
+    amplitude_mm: float = typer.Option(3.0, "--amplitude", min=0.1, max=50.0, help="Forward travel per cycle, mm (at most the usable airway length, ~70 mm)."),
+    cycles: int = typer.Option(1, "--cycles", min=1, max=20, help="Forward-backward cycles per trial."),
     no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the uncompensated-latency rerun."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the plots (PNG) and stability.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
@@ -67,10 +67,6 @@ def stability(
 
     from endoar.experiments.stability import evaluate_stability, stability_figures
 
-    if not 1 <= trials <= 50:
-        raise UserError(f"--trials: expected 1..50, got {trials}")
-    if not amplitude_mm > 0 or cycles < 1:
-        raise UserError(f"--amplitude / --cycles: expected > 0 mm and >= 1, got {amplitude_mm} / {cycles}")
     image_size = parse_size(size, *SIZE_LIMITS)
     result = evaluate_stability(path=path.value, trials=trials, seed=seed, image_size=image_size,
                                 ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles)
@@ -101,11 +97,11 @@ def stability(
 def live(
     scene: Scene = typer.Option(Scene.nasal, "--scene", help="Twin scene (the parametric nasal phantom)."),
     path: DepthPathOpt = typer.Option(DepthPathOpt.fused, "--path", help="Depth path: thesis, fused, raw or oracle."),
-    duration_s: float = typer.Option(5.0, "--duration", help="Length of the centreline fly-through, s."),
-    rate_hz: float = typer.Option(20.0, "--rate", help="Video frame rate of the simulated scope, Hz."),
+    duration_s: float = typer.Option(5.0, "--duration", min=0.2, max=600.0, help="Length of the centreline fly-through, s."),
+    rate_hz: float = typer.Option(20.0, "--rate", min=1.0, max=120.0, help="Video frame rate of the simulated scope, Hz."),
     size: str = typer.Option("160x160", "--size", help="Image size WIDTHxHEIGHT, px."),
-    seed: int = typer.Option(0, "--seed", help="Phantom and noise seed."),
-    slicer_port: Optional[int] = typer.Option(None, "--slicer-port",
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Phantom and noise seed."),
+    slicer_port: Optional[int] = typer.Option(None, "--slicer-port", min=0, max=65535,
                                               help="Serve OpenIGTLink on this port for 3D Slicer (connector type "
                                                    "Client, localhost): ScopeToModel, Overlay, Depth, Annotations."),
     record: Optional[Path] = typer.Option(None, "--record", help="Record the session to this MCAP file."),
@@ -139,12 +135,6 @@ def live(
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
 
-    if not 0.2 <= duration_s <= 600:
-        raise UserError(f"--duration: expected 0.2-600 s, got {duration_s}")
-    if not 1.0 <= rate_hz <= 120.0:
-        raise UserError(f"--rate: expected 1-120 Hz, got {rate_hz}")
-    if slicer_port is not None and not 0 <= slicer_port <= 65535:
-        raise UserError(f"--slicer-port: expected 0-65535, got {slicer_port}")
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
     w, h = parse_size(size, *SIZE_LIMITS)
@@ -358,19 +348,19 @@ def run(
     registration: Path = typer.Option(..., "--registration", help="world_from_tracker 4x4 text file (patient "
                                                                    "registration, model <- tracker), mm."),
     tool: str = typer.Option("Scope", "--tool", help="The scope's tool name in the tracker stream."),
-    latency_ms: float = typer.Option(0.0, "--latency-ms", help="Tracker latency to compensate, ms (temporal "
+    latency_ms: float = typer.Option(0.0, "--latency-ms", min=0.0, max=2000.0, help="Tracker latency to compensate, ms (temporal "
                                                                "calibration)."),
-    camera_latency_ms: float = typer.Option(0.0, "--camera-latency-ms",
+    camera_latency_ms: float = typer.Option(0.0, "--camera-latency-ms", min=0.0, max=2000.0,
                                             help="Capture -> arrival latency of the video, ms (subtracted from "
                                                  "frame arrival times; live devices)."),
     depth: RunDepthOpt = typer.Option(RunDepthOpt.fused, "--depth",
                                       help="Depth network (committed weights; asynchronous) or none."),
     undistort: bool = typer.Option(False, "--undistort", help="Undistort frames before depth and overlay."),
-    slicer_port: Optional[int] = typer.Option(None, "--slicer-port",
+    slicer_port: Optional[int] = typer.Option(None, "--slicer-port", min=0, max=65535,
                                               help="Serve OpenIGTLink on this port for 3D Slicer (0: any free port)."),
     record: Optional[Path] = typer.Option(None, "--record", help="Record tracking, raw video, overlay, depth and "
                                                                   "annotations to this new MCAP file."),
-    duration_s: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: "
+    duration_s: Optional[float] = typer.Option(None, "--duration", min=0.01, max=24 * 3600.0, help="Stop after this many seconds (default: "
                                                                         "when the video ends, or Ctrl-C)."),
     plan: Optional[Path] = typer.Option(None, "--plan", help=PLAN_HELP + " --registration maps the tracker into "
                                                                          "the plan's frame."),
@@ -387,7 +377,6 @@ def run(
     latency (per stage p50_ms / p95_ms, capture_to_output, depth compute), stage_errors, tracking_samples,
     seconds, video (status, frames, last_error), depth, record, slicer; plan, views and review as in `ar live`.
     """
-    import math
     import time as _time
 
     from endoar.devices.video import VideoCaptureSource
@@ -395,13 +384,6 @@ def run(
     from endoar.geometry.camera import CameraModel
     from endoar.pipeline.ar_runner import build_ar_runner
 
-    for name, value in (("--latency-ms", latency_ms), ("--camera-latency-ms", camera_latency_ms)):
-        if not (math.isfinite(value) and 0.0 <= value <= 2000.0):
-            raise UserError(f"{name}: expected 0-2000 ms, got {value}")
-    if duration_s is not None and not (math.isfinite(duration_s) and 0.0 < duration_s <= 24 * 3600):
-        raise UserError(f"--duration: expected > 0 s, got {duration_s}")
-    if slicer_port is not None and not 0 <= slicer_port <= 65535:
-        raise UserError(f"--slicer-port: expected 0-65535, got {slicer_port}")
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
     try:

@@ -53,7 +53,7 @@ def handeye(
     tracker_poses: List[Path] = typer.Option(..., "--tracker-poses", help="tracker_from_sensor poses: 4x4 files/dir or TUM."),
     camera_poses: List[Path] = typer.Option(..., "--camera-poses", help="camera_from_pattern poses, same count and order."),
     method: HandEyeMethod = typer.Option(HandEyeMethod.tsai, "--method", help="tsai (thesis), park, daniilidis, refined."),
-    bootstrap: int = typer.Option(0, "--bootstrap", help="Bootstrap resamples for the uncertainty (0 = off)."),
+    bootstrap: int = typer.Option(0, "--bootstrap", min=0, max=10_000, help="Bootstrap resamples for the uncertainty (0 = off)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Hand-eye calibration AX = XB: the sensor_from_camera transform.
@@ -142,7 +142,7 @@ def camera(
 def temporal(
     reference: Path = typer.Option(..., "--reference", help="TUM trajectory of the reference stream (t in s)."),
     moving: Path = typer.Option(..., "--moving", help="TUM trajectory of the stream whose clock is offset."),
-    max_offset_s: float = typer.Option(1.0, "--max-offset-s", help="Search range, +- seconds."),
+    max_offset_s: float = typer.Option(1.0, "--max-offset-s", min=0.001, max=60.0, help="Search range, +- seconds."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Time offset between two pose streams by cross-correlating speed profiles (moving time + offset = reference time).

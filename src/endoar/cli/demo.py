@@ -40,7 +40,7 @@ def _serve_with_defaults(seed: int) -> None:
 
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder for report.html and figures."),
-    seed: int = typer.Option(0, "--seed", help="Seed of every generated data set."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of every generated data set."),
     as_json: bool = typer.Option(False, "--json", help="Print the headline numbers as one JSON object."),
     serve_ui: bool = typer.Option(False, "--serve", help="Instead of the report, start the live AR browser UI on the "
                                                          "twin (`endoar serve` with its defaults)."),

@@ -57,18 +57,18 @@ def train(
     input_style: Optional[Input] = typer.Option(None, "--input", help="synthetic | endoscopic | translated (endoscopic through "
                                                 "--generator); default synthetic for depth, endoscopic for fused."),
     generator: Optional[Path] = typer.Option(None, "--generator", help="Generator model file for --input translated."),
-    steps: int = typer.Option(1000, "--steps", help="Optimiser steps."),
-    batch: int = typer.Option(8, "--batch", help="Samples per step and process."),
-    lr: float = typer.Option(1e-3, "--lr", help="Peak Adam learning rate (warm-up, cosine decay)."),
+    steps: int = typer.Option(1000, "--steps", min=1, max=1_000_000, help="Optimiser steps."),
+    batch: int = typer.Option(8, "--batch", min=1, max=256, help="Samples per step and process."),
+    lr: float = typer.Option(1e-3, "--lr", min=1e-8, max=1.0, help="Peak Adam learning rate (warm-up, cosine decay)."),
     size: str = typer.Option("128x128", "--size", help="Training size WIDTHxHEIGHT, px (multiple of 16 for depth 4)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of weights, batch order and augmentation."),
-    width: Optional[int] = typer.Option(None, "--width", help="Network base width (default: the class's)."),
-    net_depth: int = typer.Option(4, "--net-depth", help="Stride-2 levels of the network."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of weights, batch order and augmentation."),
+    width: Optional[int] = typer.Option(None, "--width", min=1, max=256, help="Network base width (default: the class's)."),
+    net_depth: int = typer.Option(4, "--net-depth", min=2, max=8, help="Stride-2 levels of the network."),
     invalid: Invalid = typer.Option(Invalid.far, "--invalid", help="Pixels without ground truth: far (train towards 25 mm) or ignore."),
     augment: bool = typer.Option(True, "--augment/--no-augment", help="Noise / exposure / gamma / colour / flip augmentation."),
-    checkpoint_every: int = typer.Option(100, "--checkpoint-every", help="Checkpoint interval, steps."),
+    checkpoint_every: int = typer.Option(100, "--checkpoint-every", min=1, max=1_000_000, help="Checkpoint interval, steps."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from <OUT>.ckpt when its settings match."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default: torch's)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, max=256, help="torch CPU threads (default: torch's)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -83,19 +83,12 @@ def train(
 
     dirs = check_data_dirs(data)
     w, h = parse_wxh(size)
-    for name, v in (("--steps", steps), ("--batch", batch), ("--checkpoint-every", checkpoint_every)):
-        if v < 1:
-            raise UserError(f"--{name.lstrip('-')}: expected >= 1, got {v}")
-    if width is not None and width < 1:
-        raise UserError(f"--width: expected >= 1, got {width}")
     style = input_style.value if input_style else None
     if style == "translated":
         if generator is None:
             raise UserError("--generator: --input translated needs the generator model file")
         if not generator.is_file():
             raise UserError(f"--generator: file {generator} not found")
-    if not (lr > 0):
-        raise UserError(f"--lr: expected > 0, got {lr}")
     result = train_depth(dirs, out, kind=kind.value, input_style=style, steps=steps, batch_size=batch, lr=lr, size=(w, h),
                          seed=seed, width=width, net_depth=net_depth, generator=generator, augment=augment,
                          invalid=invalid.value, checkpoint_every=checkpoint_every, resume=resume,
@@ -116,11 +109,11 @@ def evaluate_cmd(
     alignment: Alignment = typer.Option(Alignment.none, "--alignment", help="Top-level abs_rel/rmse_mm/delta1: none (metric "
                                         "depth as predicted, the thesis's protocol) or median (per-image median scaling)."),
     input_style: str = typer.Option("endoscopic", "--input", help="Twin style used as input: endoscopic (default) or synthetic."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate at most this many frames (evenly spaced)."),
+    frames: Optional[int] = typer.Option(None, "--frames", min=1, max=1_000_000, help="Evaluate at most this many frames (evenly spaced)."),
     backend: Backend = typer.Option(Backend.torch, "--backend", help="torch or onnx."),
     resize: bool = typer.Option(True, "--resize/--no-resize", help="Run the nets at their training size (frames resized, "
                                 "depth resized back) instead of the data's size."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, max=256, help="CPU threads."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Score predicted depth against ground truth (thesis Table 4.1 protocol).
@@ -137,8 +130,6 @@ def evaluate_cmd(
 
     if not data.is_dir():
         raise UserError(f"--data: folder {data} not found")
-    if frames is not None and frames < 1:
-        raise UserError(f"--frames: expected >= 1, got {frames}")
     if input_style not in ("endoscopic", "synthetic"):
         raise UserError(f"--input: expected endoscopic or synthetic, got {input_style!r}")
     for name, f in (("--model", model), ("--style-model", style_model)):
@@ -152,10 +143,10 @@ def evaluate_cmd(
 @app.command("bench")
 def bench(
     size: str = typer.Option("256x256", "--size", help="Frame size WIDTHxHEIGHT, px."),
-    repeats: int = typer.Option(20, "--repeats", help="Timed calls per path and backend (median reported)."),
+    repeats: int = typer.Option(20, "--repeats", min=1, max=1000, help="Timed calls per path and backend (median reported)."),
     weights_dir: Optional[Path] = typer.Option(None, "--weights-dir", help="Folder of depth.pt / fused.pt / style.pt "
                                                "(default: the committed weights)."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (default: all cores)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, max=256, help="CPU threads (default: all cores)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Per-stage latency of each path with torch and ONNX Runtime, next to the thesis's GPU figures.
@@ -167,12 +158,8 @@ def bench(
     from endoar.depth.infer import benchmark_paths
 
     w, h = parse_wxh(size)
-    if repeats < 1:
-        raise UserError(f"--repeats: expected >= 1, got {repeats}")
     if weights_dir is not None and not weights_dir.is_dir():
         raise UserError(f"--weights-dir: folder {weights_dir} not found")
-    if threads is not None and threads < 1:
-        raise UserError(f"--threads: expected >= 1, got {threads}")
     result = benchmark_paths(size=(h, w), repeats=repeats, weights_dir=weights_dir, threads=threads)
     if as_json:
         emit(result, True)

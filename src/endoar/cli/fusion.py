@@ -14,15 +14,15 @@ app = typer.Typer(help="FBG pose model and visual-strain fusion (thesis chapter 
 @app.command("elm")
 def elm(
     data: Path = typer.Option(..., "--data", help="A recording with /fbg and /ground_truth (tool 'tip'), e.g. from `endoar robot sim`."),
-    n_init: int = typer.Option(450, "--init", help="Samples of the initial (Moore-Penrose / ridge) fit (thesis: 450)."),
-    n_nodes: int = typer.Option(200, "--nodes", help="RBF hidden nodes (thesis: 200)."),
-    forgetting: float = typer.Option(1.0, "--forgetting", help="Forgetting factor w in (0, 1] of the online update (FOS-ELM)."),
-    labels_noise_mm: float = typer.Option(0.0, "--labels-noise-mm", help="Camera-like noise on the labels the model learns from, mm per axis."),
-    labels_noise_deg: float = typer.Option(0.0, "--labels-noise-deg", help="Rotation noise on the labels, deg per axis."),
+    n_init: int = typer.Option(450, "--init", min=10, max=100_000, help="Samples of the initial (Moore-Penrose / ridge) fit (thesis: 450)."),
+    n_nodes: int = typer.Option(200, "--nodes", min=1, max=2000, help="RBF hidden nodes (thesis: 200)."),
+    forgetting: float = typer.Option(1.0, "--forgetting", min=0.01, max=1.0, help="Forgetting factor w of the online update (FOS-ELM)."),
+    labels_noise_mm: float = typer.Option(0.0, "--labels-noise-mm", min=0.0, max=100.0, help="Camera-like noise on the labels the model learns from, mm per axis."),
+    labels_noise_deg: float = typer.Option(0.0, "--labels-noise-deg", min=0.0, max=180.0, help="Rotation noise on the labels, deg per axis."),
     no_update: bool = typer.Option(False, "--no-update", help="Frozen-model ablation: no online updates."),
-    label_rate_hz: float = typer.Option(20.0, "--label-rate", help="Rate of the labels (camera / SLAM poses), Hz; the thesis's 50 ms step = 20. 0 = every FBG sample labelled."),
+    label_rate_hz: float = typer.Option(20.0, "--label-rate", min=0.0, max=1e5, help="Rate of the labels (camera / SLAM poses), Hz; the thesis's 50 ms step = 20. 0 = every FBG sample labelled."),
     tool: str = typer.Option("tip", "--tool", help="Ground-truth tool whose pose is learned (tip | camera)."),
-    seed: int = typer.Option(0, "--seed", help="Centre selection and label-noise seed."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Centre selection and label-noise seed."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Fit the FBG -> tip-pose ELM on the first --init samples (recorded ground truth as labels), then run online
@@ -37,8 +37,6 @@ def elm(
     thesis's kind of number, for comparison only), std_error_correlation, change (before/after/recovery around a
     temperature step, when the recording has one), thesis.
     """
-    import math
-
     import numpy as np
 
     from endoar.fusion.online import label_mask_at_rate, noisy_labels, run_online
@@ -46,10 +44,6 @@ def elm(
 
     if not data.is_file():
         raise UserError(f"--data: no such file {data}")
-    if n_init < 10 or n_nodes < 1 or not (0 < forgetting <= 1) or not (0 <= label_rate_hz <= 1e5):
-        raise UserError("need --init >= 10, --nodes >= 1, 0 < --forgetting <= 1, 0 <= --label-rate <= 1e5")
-    if not (math.isfinite(labels_noise_mm) and labels_noise_mm >= 0 and math.isfinite(labels_noise_deg) and labels_noise_deg >= 0):
-        raise UserError("need --labels-noise-mm >= 0 and --labels-noise-deg >= 0")
     fbg = read_fbg(data, TOPIC_FBG)
     if not fbg:
         raise UserError(f"{data}: no FBG samples on {TOPIC_FBG}")
@@ -91,22 +85,18 @@ def elm(
     emit(out, as_json, title="FBG pose model (ELM)")
 
 
-def _check_run_args(scenario: str, duration_s: float) -> None:
-    import math
-
+def _check_run_args(scenario: str) -> None:
     from endoar.experiments.visual_strain import FUSION_SCENARIOS
 
     if scenario not in FUSION_SCENARIOS:
         raise UserError(f"--scenario: expected one of {', '.join(FUSION_SCENARIOS)}, got {scenario!r}")
-    if not (math.isfinite(duration_s) and 26.0 <= duration_s <= 3600.0):
-        raise UserError(f"--duration: expected 26-3600 s (the VO and the ELM initialise over the first ~20 s), got {duration_s}")
 
 
 @app.command("run")
 def run(
     scenario: str = typer.Option("normal", "--scenario", help="normal | obstacle | occlusion | darkness | glare | temperature | base-motion."),
-    duration_s: float = typer.Option(200.0, "--duration", help="Run length, s (the thesis's runs: ~200 s)."),
-    seed: int = typer.Option(0, "--seed", help="Scene, disturbance, robot-path and noise seed."),
+    duration_s: float = typer.Option(200.0, "--duration", min=26.0, max=3600.0, help="Run length, s (the thesis's runs: ~200 s; the VO and the ELM initialise over the first ~20 s)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Scene, disturbance, robot-path and noise seed."),
     out: Path = typer.Option(None, "--out", help="Folder for plots (error vs time, 3-D paths) and result.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
@@ -123,7 +113,7 @@ def run(
     from endoar.experiments.visual_strain import run_fusion_experiment
     from endoar.report.fusion_section import error_figure, paths_figure, run_json
 
-    _check_run_args(scenario, duration_s)
+    _check_run_args(scenario)
     result = run_fusion_experiment(scenario, duration_s, seed=seed, progress=not as_json)
     body = run_json(result, duration_s)
     if out is not None:
@@ -140,8 +130,8 @@ def stitch(
     scenario: str = typer.Option("normal", "--scenario", help="As `fusion run`."),
     poses: str = typer.Option("fusion", "--poses", help="slam | fusion | truth: whose poses place the frames."),
     out: Path = typer.Option(..., "--out", help="Folder for mosaic.png, mosaic_truth.png and result.json."),
-    duration_s: float = typer.Option(60.0, "--duration", help="Run length, s."),
-    seed: int = typer.Option(0, "--seed", help="As `fusion run`."),
+    duration_s: float = typer.Option(60.0, "--duration", min=26.0, max=3600.0, help="Run length, s (as `fusion run`)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="As `fusion run`."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """6-D image stitching (thesis Figs. 3.6c, 3.9): the frames projected onto the table plane by the chosen poses
@@ -159,7 +149,7 @@ def stitch(
     from endoar.experiments.visual_strain import run_fusion_experiment
     from endoar.report.fusion_section import MosaicHook
 
-    _check_run_args(scenario, duration_s)
+    _check_run_args(scenario)
     if poses not in ("slam", "fusion", "truth", "fbg", "filter"):
         raise UserError(f"--poses: expected slam, fusion or truth, got {poses!r}")
     hook = MosaicHook(("truth",) if poses == "truth" else ("truth", poses))

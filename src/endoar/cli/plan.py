@@ -59,8 +59,8 @@ def import_(
 @app.command("export")
 def export(
     out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
-    seed: int = typer.Option(0, "--seed", help="Which phantom patient (make_nasal_phantom seed)."),
-    voxel_mm: float = typer.Option(0.75, "--voxel-mm", help="Voxel size of the synthetic CT and label map, mm (0.25-2)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Which phantom patient (make_nasal_phantom seed)."),
+    voxel_mm: float = typer.Option(0.75, "--voxel-mm", min=0.25, max=2.0, help="Voxel size of the synthetic CT and label map, mm."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Write endoar's twin phantom as a plan bundle: a synthetic CT (HU), its label map (.seg.nrrd), the structure

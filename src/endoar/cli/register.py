@@ -86,7 +86,7 @@ def points(
     model_points: Optional[Path] = typer.Option(None, "--model-points", help=MODEL_POINTS_HELP + ", as the moving side instead of --moving. Paired by label when --fixed is markups too and both have unique non-empty labels, else by order."),
     targets_fixed: Optional[Path] = typer.Option(None, "--targets-fixed", help="M x 3 targets, fixed frame."),
     targets_moving: Optional[Path] = typer.Option(None, "--targets-moving", help="M x 3 targets, moving frame."),
-    fle_mm: Optional[float] = typer.Option(None, "--fle-mm", help="RMS fiducial localisation error, for predicted TRE (eq. 2.22)."),
+    fle_mm: Optional[float] = typer.Option(None, "--fle-mm", min=0.0, max=100.0, help="RMS fiducial localisation error, for predicted TRE (eq. 2.22)."),
     scale: bool = typer.Option(False, "--scale", help="Also estimate an isotropic scale (Umeyama)."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -141,7 +141,7 @@ def surface(
     fixed: Path = typer.Option(..., "--fixed", help="Mesh of the fixed surface (any trimesh-readable file), mm."),
     moving: Path = typer.Option(..., "--moving", help="N x 3 surface points in the moving frame, mm."),
     init: Optional[Path] = typer.Option(None, "--init", help="4x4 text file: initial fixed_from_moving (else multi-start)."),
-    trim: float = typer.Option(0.9, "--trim", help="Trimmed ICP: fraction of best-matching points kept each iteration."),
+    trim: float = typer.Option(0.9, "--trim", min=0.01, max=1.0, help="Trimmed ICP: fraction of best-matching points kept each iteration."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Surface-based registration: trimmed, robust point-to-plane ICP of points to a mesh.
@@ -182,8 +182,8 @@ def acquire(
     reference: Optional[str] = typer.Option(None, "--reference", help="Patient reference tool (e.g. Reference); omit for the tracker frame."),
     tip_mm: Tuple[float, float, float] = typer.Option(..., "--tip-mm", help="Pivot-calibrated tip in the pointer's frame, mm."),
     model_points: Optional[Path] = typer.Option(None, "--model-points", help="N x 3 model landmarks (mm), in touch order; or a 3D Slicer .mrk.json / .fcsv (its fiducials) or a plan bundle folder, LPS mm, in control-point order."),
-    min_dwell_s: float = typer.Option(0.5, "--min-dwell-s", help="Shortest rest that counts as a touch."),
-    max_spread_mm: float = typer.Option(1.0, "--max-spread-mm", help="Largest tip wander during a rest."),
+    min_dwell_s: float = typer.Option(0.5, "--min-dwell-s", min=0.01, max=60.0, help="Shortest rest that counts as a touch."),
+    max_spread_mm: float = typer.Option(1.0, "--max-spread-mm", min=0.01, max=50.0, help="Largest tip wander during a rest."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Pointer-based fiducial acquisition (thesis 4.3.1 step III): dwell detection, averaging, registration to the model.

@@ -15,15 +15,15 @@ app = typer.Typer(help="Soft continuum robot with a helical FBG fibre (thesis ch
 @app.command("sim")
 def sim(
     scenario: str = typer.Option("random", "--scenario", help="sweep (the thesis's spiral) | random (random reach) | temperature (random + 2 K step)."),
-    duration_s: float = typer.Option(60.0, "--duration", help="Run length, s."),
-    seed: int = typer.Option(0, "--seed", help="Waypoint and interrogator-noise seed."),
+    duration_s: float = typer.Option(60.0, "--duration", min=0.01, max=3600.0, help="Run length, s."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Waypoint and interrogator-noise seed."),
     out: Path = typer.Option(..., "--out", help="Output .mcap (/fbg, /ground_truth, /robot/state, /camera_truth)."),
-    fbg_rate_hz: float = typer.Option(100.0, "--fbg-rate", help="Interrogator rate, Hz (real ones: 100-3000)."),
-    camera_rate_hz: float = typer.Option(30.0, "--camera-rate", help="Tip-camera frame rate, Hz."),
-    noise_pm: float = typer.Option(1.0, "--noise-pm", help="Interrogator wavelength noise, pm (1-sigma)."),
-    max_pressure_kpa: float = typer.Option(40.0, "--max-pressure", help="Largest chamber pressure, kPa."),
-    drift_k_per_min: float = typer.Option(0.0, "--drift-k-per-min", help="Slow body-temperature drift, K/min."),
-    base_motion_mm: float = typer.Option(0.0, "--base-motion-mm", help="Amplitude of a slow sway of the robot's mount, mm (0 = fixed)."),
+    fbg_rate_hz: float = typer.Option(100.0, "--fbg-rate", min=1.0, max=20_000.0, help="Interrogator rate, Hz (real ones: 100-3000)."),
+    camera_rate_hz: float = typer.Option(30.0, "--camera-rate", min=0.1, max=1000.0, help="Tip-camera frame rate, Hz."),
+    noise_pm: float = typer.Option(1.0, "--noise-pm", min=0.0, max=1000.0, help="Interrogator wavelength noise, pm (1-sigma), < 1000."),
+    max_pressure_kpa: float = typer.Option(40.0, "--max-pressure", min=0.1, max=60.0, help="Largest chamber pressure, kPa."),
+    drift_k_per_min: float = typer.Option(0.0, "--drift-k-per-min", min=-10.0, max=10.0, help="Slow body-temperature drift, K/min."),
+    base_motion_mm: float = typer.Option(0.0, "--base-motion-mm", min=0.0, max=50.0, help="Amplitude of a slow sway of the robot's mount, mm (0 = fixed)."),
     ideal: bool = typer.Option(False, "--ideal", help="No model mismatch (no gravity, hysteresis or twist)."),
     video: bool = typer.Option(False, "--video", help="Also render the tip camera over the LEGO-like tabletop to /video (same clock)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
@@ -48,13 +48,8 @@ def sim(
 
     if scenario not in SCENARIOS:
         raise UserError(f"--scenario: expected one of {', '.join(SCENARIOS)}, got {scenario!r}")
-    checks = [(duration_s > 0 and math.isfinite(duration_s), "--duration > 0"), (1 <= fbg_rate_hz <= 20000, "1 <= --fbg-rate <= 20000"),
-              (0 < camera_rate_hz <= 1000, "0 < --camera-rate <= 1000"), (0 <= noise_pm < 1000, "0 <= --noise-pm < 1000"),
-              (0 < max_pressure_kpa <= 60, "0 < --max-pressure <= 60"), (0 <= base_motion_mm <= 50, "0 <= --base-motion-mm <= 50"),
-              (math.isfinite(drift_k_per_min) and abs(drift_k_per_min) <= 10, "|--drift-k-per-min| <= 10")]
-    for ok, what in checks:
-        if not ok:
-            raise UserError(f"need {what}")
+    if noise_pm >= 1000:  # the other ranges are the options' own min / max
+        raise UserError(f"--noise-pm: expected < 1000 pm, got {noise_pm}")
     if duration_s * fbg_rate_hz > 2_000_000:
         raise UserError(f"--duration x --fbg-rate = {duration_s * fbg_rate_hz:.0f} samples; at most 2,000,000 per run")
     if out.exists() and not overwrite:

@@ -59,12 +59,12 @@ def run(
     camera: Path = typer.Option(..., "--camera", help="camera.json (CameraModel: K, dist, image_size = the images' size)."),
     out: Path = typer.Option(None, "--out", help="Write the tracked frames' world_from_camera as TUM (t x y z qx qy qz qw)."),
     truth: Path = typer.Option(None, "--truth", help="Reference TUM trajectory: adds ate_rmse / ate_mae / ate_max after Sim(3) alignment."),
-    fps: float = typer.Option(30.0, "--fps", help="Frame rate for frame times index / fps (when the folder has no times.txt), Hz."),
+    fps: float = typer.Option(30.0, "--fps", min=0.01, max=10_000.0, help="Frame rate for frame times index / fps (when the folder has no times.txt), Hz."),
     mask: Path = typer.Option(None, "--mask", help="Valid-region image (grey > 127 = use); default: a file named *mask* in --frames, if any."),
     pattern: str = typer.Option(None, "--glob", help="Only frames matching this glob (default: all images except *mask*/*depth*/*occluder*)."),
-    max_width: int = typer.Option(640, "--max-width", help="Images wider than this are downscaled for processing, px."),
-    baseline_mm: float = typer.Option(None, "--baseline-mm", help="True length of the first initialisation's motion, mm: metric output."),
-    max_diff: float = typer.Option(0.01, "--max-diff", help="Largest time difference when pairing with --truth, s."),
+    max_width: int = typer.Option(640, "--max-width", min=32, max=16_384, help="Images wider than this are downscaled for processing, px."),
+    baseline_mm: float = typer.Option(None, "--baseline-mm", min=0.001, max=10_000.0, help="True length of the first initialisation's motion, mm: metric output."),
+    max_diff: float = typer.Option(0.01, "--max-diff", min=0.0, max=60.0, help="Largest time difference when pairing with --truth, s."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Track the camera through the frames with the KLT/PnP/bundle-adjustment odometry of `endoar.slam.vo`.
@@ -89,12 +89,6 @@ def run(
     from endoar.slam.evaluate import evaluate_trajectory
     from endoar.slam.vo import VisualOdometry, VOConfig
 
-    if not (np.isfinite(fps) and fps > 0):
-        raise UserError(f"--fps: expected > 0, got {fps}")
-    if max_width < 32:
-        raise UserError(f"--max-width: expected >= 32 px, got {max_width}")
-    if baseline_mm is not None and not (np.isfinite(baseline_mm) and baseline_mm > 0):
-        raise UserError(f"--baseline-mm: expected > 0, got {baseline_mm}")
     if not camera.is_file():
         raise UserError(f"--camera: no such file {camera}")
     cam = CameraModel.load_json(camera)

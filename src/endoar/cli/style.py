@@ -44,20 +44,20 @@ def train(
     real_dir: Optional[Path] = typer.Option(None, "--real-dir", help="Folder of real frames (*.jpg, recursive) mixed into X "
                                             "(default: ../shared/data/EndoscopyDepthEstimation-Pytorch when present)."),
     no_real: bool = typer.Option(False, "--no-real", help="Use no real frames (X = twin endoscopic frames only)."),
-    steps: int = typer.Option(1000, "--steps", help="Optimiser steps (each: G and F, then D_X and D_Y)."),
-    batch: int = typer.Option(1, "--batch", help="Images per domain, step and process (thesis: 1)."),
-    lr: float = typer.Option(2e-4, "--lr", help="Adam learning rate (thesis: 2e-4); linear decay over the second half."),
+    steps: int = typer.Option(1000, "--steps", min=1, max=1_000_000, help="Optimiser steps (each: G and F, then D_X and D_Y)."),
+    batch: int = typer.Option(1, "--batch", min=1, max=64, help="Images per domain, step and process (thesis: 1)."),
+    lr: float = typer.Option(2e-4, "--lr", min=1e-8, max=1.0, help="Adam learning rate (thesis: 2e-4); linear decay over the second half."),
     size: str = typer.Option("128x128", "--size", help="Training size WIDTHxHEIGHT, px (multiple of 4)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of weights, batch order, augmentation."),
-    width: int = typer.Option(16, "--width", help="Generator base width (CycleGAN: 64)."),
-    blocks: int = typer.Option(3, "--blocks", help="Residual blocks (thesis: 9)."),
-    disc_width: int = typer.Option(32, "--disc-width", help="PatchGAN base width (CycleGAN: 64)."),
-    cycle: float = typer.Option(10.0, "--cycle", help="Cycle-consistency weight lambda (thesis: 10)."),
-    identity: float = typer.Option(0.5, "--identity", help="Identity weight as a fraction of lambda (0: off)."),
-    real_fraction: float = typer.Option(0.25, "--real-fraction", help="Share of X draws that are real frames."),
-    checkpoint_every: int = typer.Option(100, "--checkpoint-every", help="Checkpoint interval, steps (<OUT>.ckpt)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of weights, batch order, augmentation."),
+    width: int = typer.Option(16, "--width", min=1, max=128, help="Generator base width (CycleGAN: 64)."),
+    blocks: int = typer.Option(3, "--blocks", min=0, max=32, help="Residual blocks (thesis: 9)."),
+    disc_width: int = typer.Option(32, "--disc-width", min=1, max=128, help="PatchGAN base width (CycleGAN: 64)."),
+    cycle: float = typer.Option(10.0, "--cycle", min=0.0, max=1000.0, help="Cycle-consistency weight lambda (thesis: 10)."),
+    identity: float = typer.Option(0.5, "--identity", min=0.0, max=10.0, help="Identity weight as a fraction of lambda (0: off)."),
+    real_fraction: float = typer.Option(0.25, "--real-fraction", min=0.0, max=1.0, help="Share of X draws that are real frames."),
+    checkpoint_every: int = typer.Option(100, "--checkpoint-every", min=1, max=1_000_000, help="Checkpoint interval, steps (<OUT>.ckpt)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from <OUT>.ckpt when its settings match."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default: torch's)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, max=256, help="torch CPU threads (default: torch's)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -73,16 +73,8 @@ def train(
 
     dirs = check_data_dirs(data)
     w, h = parse_wxh(size)
-    for name, v in (("--steps", steps), ("--batch", batch), ("--checkpoint-every", checkpoint_every), ("--width", width),
-                    ("--disc-width", disc_width)):
-        if v < 1:
-            raise UserError(f"{name}: expected >= 1, got {v}")
-    if blocks < 0:
-        raise UserError(f"--blocks: expected >= 0, got {blocks}")
     if real_dir is not None and not real_dir.is_dir():
         raise UserError(f"--real-dir: folder {real_dir} not found")
-    if not 0.0 <= real_fraction <= 1.0:
-        raise UserError(f"--real-fraction: expected a probability in [0, 1], got {real_fraction}")
     result = train_style(dirs, out, real_dir=False if no_real else real_dir, steps=steps, batch_size=batch, lr=lr, size=(w, h),
                          seed=seed, width=width, n_blocks=blocks, disc_width=disc_width, cycle=cycle, identity=identity,
                          real_fraction=real_fraction, checkpoint_every=checkpoint_every, resume=resume,

@@ -15,14 +15,14 @@ app = typer.Typer(help="Tracking: simulated EM sessions on the digital twin.", n
 
 @app.command("sim")
 def sim(
-    duration_s: float = typer.Option(10.0, "--duration", help="Session length, s."),
+    duration_s: float = typer.Option(10.0, "--duration", min=0.01, max=3600.0, help="Session length, s."),
     out: Path = typer.Option(..., "--out", help="Output .mcap (tracking on /tracking, truth on /ground_truth)."),
-    distortion_mm: float = typer.Option(0.0, "--distortion", help="A steel instrument this far (mm) beside the sensor; 0 = none."),
-    latency_ms: float = typer.Option(0.0, "--latency-ms", help="Tracker latency, ms (Aurora-like: 80)."),
-    dropout: float = typer.Option(0.0, "--dropout", help="Fraction of samples dropped (MISSING)."),
-    rate_hz: float = typer.Option(40.0, "--rate", help="Tracker rate, Hz."),
-    seed: int = typer.Option(0, "--seed", help="Noise and dropout seed."),
-    phantom_seed: int = typer.Option(0, "--phantom-seed", help="Which nasal phantom ('patient')."),
+    distortion_mm: float = typer.Option(0.0, "--distortion", min=0.0, max=1000.0, help="A steel instrument this far (mm) beside the sensor; 0 = none."),
+    latency_ms: float = typer.Option(0.0, "--latency-ms", min=0.0, max=2000.0, help="Tracker latency, ms (Aurora-like: 80)."),
+    dropout: float = typer.Option(0.0, "--dropout", min=0.0, max=1.0, help="Fraction of samples dropped (MISSING), < 1."),
+    rate_hz: float = typer.Option(40.0, "--rate", min=0.1, max=500.0, help="Tracker rate, Hz."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Noise and dropout seed."),
+    phantom_seed: int = typer.Option(0, "--phantom-seed", min=0, max=2**32 - 1, help="Which nasal phantom ('patient')."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
@@ -46,8 +46,8 @@ def sim(
     from endoar.streams.records import ToolPose, TrackingSample
     from endoar.twin.trajectories import forward_backward
 
-    if duration_s <= 0 or rate_hz <= 0 or not 0 <= dropout < 1 or latency_ms < 0 or distortion_mm < 0:
-        raise UserError("need --duration > 0, --rate > 0, 0 <= --dropout < 1, --latency-ms >= 0, --distortion >= 0")
+    if dropout >= 1:  # the other ranges are the options' own min / max
+        raise UserError(f"--dropout: expected a fraction < 1, got {dropout}")
     anatomy = make_nasal_phantom(seed=phantom_seed, voxel_mm=0.75)
     amplitude = 10.0
     cycles = max(1, math.ceil(duration_s * 3.0 / (2 * amplitude)) + 1)

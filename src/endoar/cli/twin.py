@@ -51,12 +51,12 @@ def parse_size(spec: str, lo: int = 8, hi: int = 4096) -> tuple[int, int]:
 @app.command("dataset")
 def dataset(
     scene: Scene = typer.Option(Scene.nasal, "--scene", help="nasal (parametric phantom) or iladder (CT-derived airway)."),
-    frames: int = typer.Option(..., "--frames", help="Number of frames (the thesis used 3,600)."),
+    frames: int = typer.Option(..., "--frames", min=1, max=100_000, help="Number of frames (the thesis used 3,600)."),
     out: Path = typer.Option(..., "--out", help="Output folder (created; an earlier dataset there is replaced)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the trajectory, texture and noise."),
-    workers: int = typer.Option(1, "--workers", help="Processes to shard the frames over."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the trajectory, texture and noise."),
+    workers: int = typer.Option(1, "--workers", min=1, max=32, help="Processes to shard the frames over."),
     size: str = typer.Option("256x256", "--size", help="Image size WIDTHxHEIGHT, px."),
-    phantom_seed: Optional[int] = typer.Option(None, "--phantom-seed", help="Which phantom 'patient' (default: --seed)."),
+    phantom_seed: Optional[int] = typer.Option(None, "--phantom-seed", min=0, max=2**32 - 1, help="Which phantom 'patient' (default: --seed)."),
     backend: Backend = typer.Option(Backend.auto, "--backend", help="auto (GL, else ray casting), gl or raycast."),
     normals: bool = typer.Option(False, "--normals", help="Also write normals/ (uint16 PNG)."),
     ids: bool = typer.Option(False, "--ids", help="Also write ids/ (uint16 PNG, id + 1)."),
@@ -67,10 +67,6 @@ def dataset(
 
     JSON keys: frames, frames_per_s (whole run, set-up included), out, seconds, backend.
     """
-    if frames < 1:
-        raise UserError(f"--frames: expected >= 1, got {frames}")
-    if workers < 1:
-        raise UserError(f"--workers: expected >= 1, got {workers}")
     w, h = parse_size(size)
     from endoar.twin.dataset import write_dataset
 
@@ -89,8 +85,8 @@ def render(
     out: Path = typer.Option(..., "--out", help="Output folder for depth.npy, rgb.png, mask.png."),
     style: Style = typer.Option(Style.synthetic, "--style", help="synthetic or endoscopic."),
     backend: Backend = typer.Option(Backend.auto, "--backend", help="auto (GL, else ray casting), gl or raycast."),
-    far_mm: float = typer.Option(100.0, "--far-mm", help="Far clipping distance, mm."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the endoscopic texture and noise."),
+    far_mm: float = typer.Option(100.0, "--far-mm", min=0.1, max=10_000.0, help="Far clipping distance, mm."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the endoscopic texture and noise."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Render one view of a mesh: z-depth (NaN where no surface), an RGB image and the hit mask.
@@ -106,8 +102,6 @@ def render(
     from endoar.io.text import read_matrix_file
     from endoar.render import Renderer
 
-    if not far_mm > 0.01:
-        raise UserError(f"--far-mm: expected > 0.01 mm, got {far_mm}")
     cam = CameraModel.load_json(camera)
     world_from_camera = check_transform(read_matrix_file(pose), name=f"--pose {pose}")
     anatomy = load_mesh_anatomy(mesh)
@@ -134,10 +128,10 @@ def trajectory(
     out: Path = typer.Option(..., "--out", help="TUM file to write (world_from_camera, mm, quat_xyzw)."),
     scene: Scene = typer.Option(Scene.nasal, "--scene", help="nasal or iladder."),
     kind: Kind = typer.Option(Kind.flythrough, "--kind", help="flythrough, forward-backward (thesis stability test) or look-around."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Number of poses (flythrough, look-around)."),
-    speed_mm_s: float = typer.Option(3.0, "--speed-mm-s", help="Speed along the path, mm/s (flythrough, forward-backward)."),
-    rate_hz: float = typer.Option(50.0, "--rate-hz", help="Sampling rate, Hz."),
-    seed: int = typer.Option(0, "--seed", help="Seed of random choices (and of the phantom)."),
+    frames: Optional[int] = typer.Option(None, "--frames", min=1, max=1_000_000, help="Number of poses (flythrough, look-around)."),
+    speed_mm_s: float = typer.Option(3.0, "--speed-mm-s", min=0.1, max=100.0, help="Speed along the path, mm/s (flythrough, forward-backward)."),
+    rate_hz: float = typer.Option(50.0, "--rate-hz", min=0.1, max=1000.0, help="Sampling rate, Hz."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of random choices (and of the phantom)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Write a camera trajectory through the twin's airway as a TUM file.
@@ -149,8 +143,6 @@ def trajectory(
     from endoar.twin import trajectories as tj
     from endoar.twin.scene import load_scene_anatomy
 
-    if frames is not None and frames < 1:
-        raise UserError(f"--frames: expected >= 1, got {frames}")
     anatomy = load_scene_anatomy(scene.value, seed)
     if kind is Kind.flythrough:
         traj = tj.centreline_flythrough(anatomy, frames, speed_mm_s=speed_mm_s, rate_hz=rate_hz, seed=seed)
