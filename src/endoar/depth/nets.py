@@ -35,6 +35,7 @@ output map is at least 1 x 1 (H, W >= 24 for n_layers=3, 3 * 2**n_layers in gene
 from __future__ import annotations
 
 import logging
+import math
 
 import torch
 from torch import nn
@@ -143,6 +144,12 @@ class DepthNet(nn.Module):
         depth: number of stride-2 levels (>= 2); H and W must be multiples of 2**depth.
         out_activation: "sigmoid" (normalised depth in [0, 1], the thesis's output) or "none" (logits).
         block: "separable" or "conv".
+        shading_prior: predict a correction of the shading prior instead of depth from scratch: the grey level's
+            log(scale / sqrt(grey)) (light at the camera: brightness ~ 1 / d^2) is fed as a fourth input channel
+            and the head's output is added to it in log depth (zero-initialised, so an untrained net *is* the
+            prior; the scale is learned); the result is mapped to normalised depth in `depth_range_mm`, as the
+            sigmoid output is, so the rest of the pipeline does not change.
+        depth_range_mm: (near, far) of the normalised output with `shading_prior`, mm.
 
     Shapes:
         forward: (B, in_channels, H, W) float -> (B, 1, H, W) float.
@@ -153,7 +160,7 @@ class DepthNet(nn.Module):
     """
 
     def __init__(self, in_channels: int = 3, base_width: int = 16, depth: int = 4, out_activation: str = "sigmoid",
-                 block: str = "separable"):
+                 block: str = "separable", shading_prior: bool = False, depth_range_mm=(0.01, 25.0)):
         super().__init__()
         _check_positive_int(in_channels, "in_channels")
         _check_positive_int(base_width, "base_width")
@@ -162,10 +169,22 @@ class DepthNet(nn.Module):
         _check_choice(block, _BLOCKS, "block")
         self.config = {"in_channels": in_channels, "base_width": base_width, "depth": depth,
                        "out_activation": out_activation, "block": block}
+        self.shading_prior = bool(shading_prior)
+        if self.shading_prior:  # (older model files have no such key and rebuild without the prior)
+            near, far = (float(v) for v in depth_range_mm)
+            if not (in_channels >= 3 and out_activation == "sigmoid" and 0.0 <= near < far):
+                raise ValueError("shading_prior: needs RGB input (in_channels >= 3), out_activation 'sigmoid' "
+                                 f"(normalised depth) and 0 <= near < far, got {in_channels}, {out_activation!r}, "
+                                 f"{depth_range_mm}")
+            self.config.update(shading_prior=True, depth_range_mm=[near, far])
+            self.depth_range_mm = (near, far)
+            # depth of a wall seen at full brightness, mm (learned; 5 mm: mid-grey 0.25 is 10 mm away)
+            self.prior_log_scale = nn.Parameter(torch.tensor(math.log(5.0)))
         self.in_channels, self.depth, self.out_activation = in_channels, depth, out_activation
         widths = [base_width * min(2**i, 8) for i in range(depth)]
         self.widths = tuple(widths)
-        stem = nn.Sequential(nn.Conv2d(in_channels, widths[0], 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(widths[0]), nn.ReLU(inplace=True))
+        stem_in = in_channels + (1 if self.shading_prior else 0)
+        stem = nn.Sequential(nn.Conv2d(stem_in, widths[0], 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(widths[0]), nn.ReLU(inplace=True))
         enc = [nn.Sequential(stem, _conv_unit(block, widths[0], widths[0]))]
         for i in range(1, depth):
             layers = [_conv_unit(block, widths[i - 1], widths[i], stride=2), _conv_unit(block, widths[i], widths[i])]
@@ -180,14 +199,33 @@ class DepthNet(nn.Module):
             c = widths[i]
         self.decoder = nn.ModuleList(dec)
         self.head = nn.Conv2d(c, 1, 3, padding=1)
+        if self.shading_prior:  # the correction starts at zero: an untrained net is the shading prior itself
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
 
     @property
     def multiple(self) -> int:
         """H and W must be multiples of this (2**depth)."""
         return 2**self.depth
 
+    def log_prior(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) log depth (mm) of the shading prior: log(scale / sqrt(grey)), grey of the 3x3-blurred RGB
+        (`endoar.depth.shading_prior`); only with `shading_prior`."""
+        grey = 0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]
+        grey = F.avg_pool2d(grey, 3, stride=1, padding=1, count_include_pad=False)
+        return self.prior_log_scale - 0.5 * torch.log(grey.clamp_min(1e-3))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         _check_input(x, self.in_channels, self.multiple, "x", f"2**depth with depth={self.depth}")
+        if self.shading_prior:
+            prior = self.log_prior(x)
+            residual = self._trunk(torch.cat([x, (prior - 2.3) * 0.5], dim=1))  # prior roughly centred, unit scale
+            near, far = self.depth_range_mm
+            return ((torch.exp(prior + residual) - near) / (far - near)).clamp(0.0, 1.0)
+        x = self._trunk(x)
+        return torch.sigmoid(x) if self.out_activation == "sigmoid" else x
+
+    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
         skips = []
         for stage in self.encoder:
             x = stage(x)
@@ -196,8 +234,7 @@ class DepthNet(nn.Module):
         for up in self.decoder:
             x = up(x, skips.pop())
         x = self.head(x)
-        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
-        return torch.sigmoid(x) if self.out_activation == "sigmoid" else x
+        return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
 
 
 class FusedDepthNet(DepthNet):
@@ -209,8 +246,9 @@ class FusedDepthNet(DepthNet):
     """
 
     def __init__(self, in_channels: int = 3, base_width: int = 24, depth: int = 4, out_activation: str = "sigmoid",
-                 block: str = "separable"):
-        super().__init__(in_channels=in_channels, base_width=base_width, depth=depth, out_activation=out_activation, block=block)
+                 block: str = "separable", shading_prior: bool = False, depth_range_mm=(0.01, 25.0)):
+        super().__init__(in_channels=in_channels, base_width=base_width, depth=depth, out_activation=out_activation,
+                         block=block, shading_prior=shading_prior, depth_range_mm=depth_range_mm)
 
 
 # -- CycleGAN generator --------------------------------------------------------------------------------

@@ -368,6 +368,7 @@ def train_depth(
     keep_checkpoint: bool = False,
     command: str | None = None,
     on_log: Callable[[dict], None] | None = None,
+    shading_prior: bool = False,
 ) -> TrainResult:
     """Train a depth network (thesis loss, Adam) on twin datasets and write it to `out`.
 
@@ -398,6 +399,7 @@ def train_depth(
         keep_checkpoint: keep `<out>.ckpt` after finishing.
         command: the command line to record (default: this process's argv).
         on_log: called with each logged row (rank 0).
+        shading_prior: the net corrects the shading prior in log depth (`endoar.depth.nets.DepthNet`).
 
     Returns:
         `TrainResult`.
@@ -435,6 +437,8 @@ def train_depth(
             net_kwargs["base_width"] = int(width)
         if block is not None:
             net_kwargs["block"] = block
+        if shading_prior:
+            net_kwargs["shading_prior"] = True
         net = make_net(kind, **net_kwargs)
         gen, gen_source = None, None
         if input_style == "translated":
