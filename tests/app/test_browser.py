@@ -7,6 +7,8 @@ checks the annotation stays put: world point unchanged, its drawn pixel within 2
 projection in every later frame, never in front of the wall along the camera ray (exact ray cast), drawn
 while hidden behind a fold in at most 20 % of frames, and the browser still shows the annotation colour
 there. It also toggles the annotation layer off (no longer drawn) and drags a polyline (lands on the wall). A screenshot goes to out/ui_screenshot.png.
+A second test loads the page with its Content-Security-Policy enforced, and opens a page of another site whose
+WebSocket the server closes with 1008 and whose POST adds nothing (docs/security.md).
 """
 
 from __future__ import annotations
@@ -104,7 +106,7 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True, timeout=60_000)
         try:
-            page = browser.new_page(viewport={"width": 1150, "height": 760})
+            page = browser.new_page(viewport={"width": 1150, "height": 760}, bypass_csp=True)  # the test evaluates strings
             page.set_default_timeout(60_000)
             page.goto(url, wait_until="domcontentloaded", timeout=60_000)
             page.wait_for_function("window.endoar && window.endoar.framesShown >= 3", timeout=60_000)
@@ -208,3 +210,41 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
     assert moved > 1.0, "the scope did not move the annotation on screen: nothing was tested"
     assert SHOT.exists() and SHOT.stat().st_size > 10_000
     assert time.monotonic() - t_start < 60
+
+
+def test_page_runs_under_its_csp_and_a_foreign_page_is_refused(served):
+    """The page works with its Content-Security-Policy enforced; a page of another site cannot open the live view
+    or add an annotation (its WebSocket is closed with 1008, its POST refused)."""
+    session, url = served
+    n_before = len(session.store)
+    evil = "http://evil.test/"
+    attack = f"""<!doctype html><script>
+      window.result = {{}};
+      const ws = new WebSocket("{url.replace('http', 'ws')}ws");
+      ws.onmessage = () => {{ window.result.frame = true; }};
+      ws.onclose = (ev) => {{ window.result.code = ev.code; }};
+      fetch("{url}api/annotations", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}},
+            body: JSON.stringify({{u: 64, v: 64}})}}).then(() => {{ window.result.posted = true; }},
+            () => {{ window.result.posted = false; }});
+    </script>"""
+    with sync_playwright() as p:
+        # the browser's own guard against public pages calling loopback (Private / Local Network Access) is
+        # switched off, so that what is tested is the server's refusal
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=60_000, args=[
+            *ARGS, "--disable-features=BlockInsecurePrivateNetworkRequests,PrivateNetworkAccessSendPreflights,"
+            "PrivateNetworkAccessRespectPreflightResults,LocalNetworkAccessChecks"])
+        try:
+            page = browser.new_page()  # CSP enforced: no bypass here
+            page.goto(url, wait_until="domcontentloaded", timeout=60_000)
+            _wait(lambda: (page.evaluate("window.endoar ? window.endoar.framesShown : 0") or 0) >= 2, 60,
+                  "frames shown under the page's CSP")
+            other = browser.new_page()
+            other.route(evil + "**", lambda route: route.fulfill(status=200, content_type="text/html", body=attack))
+            other.goto(evil, wait_until="domcontentloaded", timeout=60_000)
+            got = _wait(lambda: other.evaluate("window.result.code !== undefined && 'posted' in window.result"
+                                               " ? window.result : null"), 60, "the foreign page's attempts")
+        finally:
+            browser.close()
+    assert got.get("frame") is None, "a foreign page received a frame"
+    assert got["code"] == 1008, got  # closed by the server's Origin check (1006 would be the browser's own block)
+    assert len(session.store) == n_before, "a foreign page added an annotation"

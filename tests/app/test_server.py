@@ -13,6 +13,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 from endoar.app.server import TokenAuth, create_app, is_loopback  # noqa: E402
 from endoar.app.session import LiveSession  # noqa: E402
 
+BASE = "http://127.0.0.1:8765"  # the Host the server checks (TestClient's default "testserver" is refused)
+
 
 @pytest.fixture(scope="module")
 def session():
@@ -27,7 +29,7 @@ def session():
 def client(session):
     session.store.clear()
     session.set_paused(False)
-    return TestClient(create_app(session, start_loop=False))
+    return TestClient(create_app(session, start_loop=False), base_url=BASE)
 
 
 def _valid_pixels(session, n, rng):
@@ -129,7 +131,7 @@ def test_triplanar_and_frame(client):
 
 def test_websocket_pushes_latest_frame(client, session):
     session.step()
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect(BASE.replace("http", "ws") + "/ws") as ws:
         m = ws.receive_json()
     assert m["type"] == "frame" and m["frame"] == session.latest().index
     assert m["state"]["status"] == "OK" and len(m["data"]) > 100
@@ -158,7 +160,7 @@ def test_auth_dependency_directly():
 
 def test_token_enforced_on_http_and_websocket(session):
     # configured for a non-loopback host; TestClient binds nothing
-    c = TestClient(create_app(session, host="0.0.0.0", token="s3cret", start_loop=False))
+    c = TestClient(create_app(session, host="0.0.0.0", token="s3cret", start_loop=False), base_url="http://192.168.1.4:8765")
     assert c.get("/api/state").status_code == 401
     assert c.get("/").status_code == 401
     assert c.get("/api/triplanar/axial.png").status_code == 401
@@ -170,11 +172,11 @@ def test_token_enforced_on_http_and_websocket(session):
     from starlette.websockets import WebSocketDisconnect
 
     with pytest.raises(WebSocketDisconnect) as exc:
-        with c.websocket_connect("/ws") as ws:
+        with c.websocket_connect("ws://192.168.1.4:8765/ws") as ws:
             ws.receive_json()
     assert exc.value.code == 1008
     session.step()
-    with c.websocket_connect("/ws?token=s3cret") as ws:
+    with c.websocket_connect("ws://192.168.1.4:8765/ws?token=s3cret") as ws:
         assert ws.receive_json()["type"] == "frame"
     with pytest.raises(ValueError, match="token"):
         create_app(session, host="0.0.0.0", token=None, start_loop=False)

@@ -92,9 +92,7 @@ def test_each_numeric_option_refuses_nan(case):
 #: Numeric options still without a range: stream.py and serve.py are being reworked elsewhere. Pending, not exempt:
 #: an entry here may already have gained its range (then it is checked like any other below), but no option
 #: outside this list may lack one.
-PENDING_RANGES = {
-    ("serve", "--port"), ("serve", "--fps"), ("serve", "--seed"),
-}
+PENDING_RANGES: set = set()  # every numeric option has its range now
 
 
 def _numeric_params():

@@ -18,6 +18,14 @@ renderer's precision).
 
 A click names the frame the user saw (`frame`): the session keeps the depth and pose of its last
 `history` frames and places the annotation with that frame's, falling back to the latest one.
+
+Bounds (docs/security.md, "Browser UI"): every request does a bounded amount of work and the state a frame
+carries has a bounded size, so no request can freeze the view. A drag has at most `MAX_DRAG_SAMPLES` samples;
+its 3D curve is resampled every `POLYLINE_SPACING_MM` and, when that gives more than `MAX_POLYLINE_POINTS`
+points, more coarsely so that it has exactly that many; the store holds at most `MAX_ANNOTATIONS` annotations
+and `MAX_TOTAL_POINTS` 3D points in all. A request beyond them raises `LimitError`, and nothing is stored
+(the store never evicts silently). The render loop is the session's own thread: a request only wakes it,
+it never renders in the request's thread while the loop runs.
 """
 
 from __future__ import annotations
@@ -33,17 +41,43 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from endoar.ar.annotations import AnnotationStore, place_annotation, place_polyline, project_annotations
+from endoar.ar.annotations import (AnnotationStore, place_annotation, place_polyline, project_annotations,
+                                   resample_polyline)
 from endoar.ar.guidance import GuidanceMonitor
 from endoar.ar.overlay import EXACT_DEPTH_OCCLUSION, HudInfo, OverlayLayers, OverlayScene, render_overlay
-from endoar.errors import DataError, ShapeError
+from endoar.errors import DataError, EndoarError, ShapeError
 from endoar.geometry.transforms import invert_transform
 from endoar.streams.records import now_ns
 from endoar.streams.synced import SyncedPose
 
-__all__ = ["LiveFrame", "LiveSession", "UI_LAYERS"]
+__all__ = ["LiveFrame", "LiveSession", "LimitError", "StoreFullError", "UI_LAYERS", "MAX_ANNOTATIONS", "MAX_TOTAL_POINTS",
+           "MAX_POLYLINE_POINTS", "MAX_DRAG_SAMPLES", "MAX_LABEL_CHARS", "POLYLINE_SPACING_MM"]
 
 logger = logging.getLogger(__name__)
+
+#: Most annotations a session holds (points, labels and polylines together).
+MAX_ANNOTATIONS = 200
+#: Most 3D points of all annotations together. Each is projected and occlusion-tested every frame (twice: the
+#: overlay and the state), so this bounds the per-frame cost (about 50 ms per 1000 points on one CPU core) and the
+#: size of the state a frame carries (about 120 bytes per point).
+MAX_TOTAL_POINTS = 2000
+#: Most 3D points of one polyline after resampling.
+MAX_POLYLINE_POINTS = 500
+#: Most drag samples (pixels) of one polyline request; each is placed at its own frame's depth (about 1 ms each).
+MAX_DRAG_SAMPLES = 500
+#: Longest label, characters.
+MAX_LABEL_CHARS = 200
+#: Arc-length spacing of a placed polyline, mm (coarser for curves longer than MAX_POLYLINE_POINTS - 1 of it).
+POLYLINE_SPACING_MM = 1.0
+
+
+class LimitError(EndoarError, ValueError):
+    """A request exceeds one of the session's bounds (module docstring): too many drag samples, too long a label,
+    or (`StoreFullError`) no room left in the store. Nothing was changed."""
+
+
+class StoreFullError(LimitError):
+    """The store has no room for the annotation (count or total points); delete some first."""
 
 #: The layer toggles the UI offers -> the OverlayLayers fields each one switches.
 UI_LAYERS: dict[str, tuple[str, ...]] = {
@@ -109,12 +143,16 @@ class LiveSession:
         start_fraction, end_fraction: stretch of the centreline flown, fractions in [0, 1].
         plan: a read plan bundle (`endoar.anatomy.plan.Plan`): its airway is the scene, its structures, targets
             and first path are drawn and flown, the tri-planar views cut its volume; `scene` is then ignored.
+        max_annotations, max_total_points, max_polyline_points, max_drag_samples: the bounds (module docstring;
+            defaults the module constants).
     """
 
     def __init__(self, scene: str = "nasal", image_size=(256, 256), *, fps: float = 8.0, speed_mm_s: float = 3.0,
                  seed: int = 0, image_format: str = "jpeg", backend: str = "auto", history: int = 64,
                  triplanar_period_s: float = 1.0, ct_spacing_mm: float = 1.0, start_fraction: float = 0.05,
-                 end_fraction: float = 0.6, plan=None) -> None:
+                 end_fraction: float = 0.6, plan=None, max_annotations: int = MAX_ANNOTATIONS,
+                 max_total_points: int = MAX_TOTAL_POINTS, max_polyline_points: int = MAX_POLYLINE_POINTS,
+                 max_drag_samples: int = MAX_DRAG_SAMPLES) -> None:
         from endoar.twin import TwinScene
         from endoar.twin.trajectories import centreline_flythrough
 
@@ -122,6 +160,14 @@ class LiveSession:
             raise ValueError(f"fps: expected a rate in [0.5, 60] Hz, got {fps}")
         if image_format not in ("jpeg", "png"):
             raise ValueError(f"image_format: expected 'jpeg' or 'png', got {image_format!r}")
+        for name, value, low in (("max_annotations", max_annotations, 1), ("max_total_points", max_total_points, 2),
+                                 ("max_polyline_points", max_polyline_points, 2), ("max_drag_samples", max_drag_samples, 2)):
+            if int(value) != value or value < low:
+                raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+        self.max_annotations = int(max_annotations)
+        self.max_total_points = int(max_total_points)
+        self.max_polyline_points = int(max_polyline_points)
+        self.max_drag_samples = int(max_drag_samples)
         w, h = (int(v) for v in image_size)
         self.fps = float(fps)
         self.image_format = image_format
@@ -140,7 +186,7 @@ class LiveSession:
         poses = np.asarray(traj.world_from_camera)
         # forward then back: a continuous loop (the turn-around frames are the two ends)
         self.poses = np.concatenate([poses, poses[-2:0:-1]]) if len(poses) > 2 else poses
-        self.store = AnnotationStore()
+        self.store = AnnotationStore(capacity=self.max_annotations)  # admission (`add`) refuses before it would evict
         self.overlay_scene = OverlayScene.from_anatomy(self.anatomy)
         self.monitor = GuidanceMonitor(self.anatomy)
         self.layers = OverlayLayers()
@@ -159,6 +205,9 @@ class LiveSession:
         self._paused = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a request asks the loop for a redraw now
+        self._admit_lock = threading.Lock()
+        self._state_cache: tuple[tuple[int, int], dict] | None = None
         self._frame_times: list[float] = []
         self._overlay_version = 0
         self.dropped = 0
@@ -175,6 +224,7 @@ class LiveSession:
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the loop and wait for it (bounded)."""
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
         self._thread = None
@@ -183,15 +233,27 @@ class LiveSession:
         self.stop()
         self.twin.close()
 
+    @property
+    def running(self) -> bool:
+        """True while the background loop runs."""
+        return self._thread is not None and self._thread.is_alive()
+
     def _run(self) -> None:
         period = 1.0 / self.fps
+        due = time.perf_counter()  # when the scope moves on next
         while not self._stop.is_set():
-            t0 = time.perf_counter()
+            now = time.perf_counter()
+            advance = now >= due
+            if advance:
+                due = max(due + period, now)  # a slow frame delays the schedule, it does not make it race
             try:
-                self.step()
+                # a request's wake-up redraws at once without moving the scope; the scheduled frames keep
+                # their rate however often requests wake the loop
+                self.step(advance=advance)
             except Exception:  # keep the UI alive; the error is in the log
                 logger.exception("live session: frame failed")
-            self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+            self._wake.wait(max(0.0, due - time.perf_counter()))
+            self._wake.clear()
 
     @property
     def paused(self) -> bool:
@@ -292,8 +354,11 @@ class LiveSession:
             return self._latest
 
     def _refresh(self) -> None:
-        """Redraw the overlay at once while paused (the loop redraws anyway when running)."""
-        if self._paused or self._thread is None:
+        """Show a change at once: wake the loop when it runs (it redraws in its own thread; the request does
+        not wait for it), else redraw here."""
+        if self.running:
+            self._wake.set()
+        else:
             self.step(advance=False)
 
     # ------------------------------------------------------------------ annotations
@@ -311,36 +376,85 @@ class LiveSession:
         Returns:
             The Annotation. Raises DataError where the pixel has no valid depth.
         """
+        label = str(label)
+        if len(label) > MAX_LABEL_CHARS:
+            raise LimitError(f"label: at most {MAX_LABEL_CHARS} characters, got {len(label)}")
+        self._check_room(1)
         f = self._frame_for(frame)
         px = self._pixel(float(u), float(v))
         ann = place_annotation(px, f.depth_mm, self.camera, f.pose, kind="label" if label else "point", label=label,
                                window=0, pixel_error_px=0.5, t_ns=f.t_ns, undistort=True)
-        self.store.add(ann)
+        self.add(ann)
         logger.info("annotation %s at (%.0f, %.0f) of frame %d: %s mm", ann.id, px[0], px[1], f.index,
                     np.round(ann.points_world[0], 2).tolist())
         self._refresh()
         return ann
 
-    def drag(self, points: Sequence[Sequence[float]], frames: Sequence[int] | None = None, spacing_mm: float = 0.5):
+    def drag(self, points: Sequence[Sequence[float]], frames: Sequence[int] | None = None,
+             spacing_mm: float = POLYLINE_SPACING_MM, label: str = ""):
         """Place a polyline from drag samples (raw pixels), each with its own frame's depth and pose.
 
         Args:
-            points: (N, 2) drag samples, px, N >= 2.
+            points: (N, 2) drag samples, px, 2 <= N <= `max_drag_samples`.
             frames: (N,) frame index of each sample (default: the latest frame for all).
-            spacing_mm: resampling spacing of the 3D curve, mm.
+            spacing_mm: resampling spacing of the 3D curve, mm (coarser where the curve would otherwise have
+                more than `max_polyline_points` points).
+            label: optional name.
+
+        Raises:
+            LimitError: too many samples, or the store has no room for the curve. DataError: fewer than 2
+            samples with depth. ShapeError: bad shapes or pixels outside the image.
         """
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ShapeError(f"points: expected (N >= 2, 2) pixels, got shape {pts.shape}")
+        if len(pts) > self.max_drag_samples:
+            raise LimitError(f"points: at most {self.max_drag_samples} drag samples, got {len(pts)}")
         if frames is not None and len(frames) != len(pts):
             raise ShapeError(f"frames: expected {len(pts)} frame indices (one per point), got {len(frames)}")
+        if not spacing_mm > 0:
+            raise ValueError(f"spacing_mm: expected > 0, got {spacing_mm}")
+        label = str(label)
+        if len(label) > MAX_LABEL_CHARS:
+            raise LimitError(f"label: at most {MAX_LABEL_CHARS} characters, got {len(label)}")
+        self._check_room(2)
         fs = [self._frame_for(None if frames is None else frames[i]) for i in range(len(pts))]
         px = np.stack([self._pixel(float(u), float(v), f"points[{i}]") for i, (u, v) in enumerate(pts)])
-        ann = place_polyline(px, [f.depth_mm for f in fs], self.camera, [f.pose for f in fs], window=0,
-                             spacing_mm=spacing_mm, pixel_error_px=0.5, undistort=True)
-        self.store.add(ann)
-        self._refresh()
+        poses = {f.index: f.pose for f in fs}  # one SyncedPose per distinct frame
+        ann = place_polyline(px, [f.depth_mm for f in fs], self.camera, [poses[f.index] for f in fs], window=0,
+                             spacing_mm=spacing_mm, pixel_error_px=0.5, undistort=True, label=label)
+        ann = _cap_points(ann, self.max_polyline_points)
+        self.add(ann)
         return ann
+
+    # ------------------------------------------------------------------ admission
+    @property
+    def total_points(self) -> int:
+        """3D points of all stored annotations."""
+        return sum(len(a.points_world) for a in self.store.list())
+
+    def _check_room(self, n_points: int) -> None:
+        """LimitError when an annotation of `n_points` points would not fit (cheap; `add` re-checks)."""
+        count, total = len(self.store), self.total_points
+        if count >= self.max_annotations:
+            raise StoreFullError(f"annotations: the session holds the most it keeps ({self.max_annotations}); "
+                             "delete some first")
+        if total + n_points > self.max_total_points:
+            raise StoreFullError(f"annotations: {n_points} more point(s) would exceed the session's "
+                             f"{self.max_total_points} (it holds {total}); delete some first")
+
+    def add(self, annotation, refresh: bool = True) -> str:
+        """Store an annotation within the bounds (StoreFullError otherwise, nothing stored); shows it at once
+        unless `refresh` is False."""
+        n = len(annotation.points_world)
+        if annotation.kind.value == "polyline" and n > self.max_polyline_points:
+            raise LimitError(f"points_world: a polyline has at most {self.max_polyline_points} points, got {n}")
+        with self._admit_lock:  # check and add as one step: concurrent requests cannot both squeeze in
+            self._check_room(n)
+            self.store.add(annotation)
+        if refresh:
+            self._refresh()
+        return annotation.id
 
     def remove(self, annotation_id: str) -> bool:
         ok = self.store.remove(annotation_id)
@@ -407,9 +521,29 @@ class LiveSession:
         return pngs
 
     # ------------------------------------------------------------------ state
+    def _annotations_state(self, f: LiveFrame | None) -> dict:
+        """The annotation part of the state of frame `f`, cached per (frame, store version): many clients
+        and requests per frame cost one projection."""
+        key = (-1 if f is None else f.index, self.store.version)
+        cached = self._state_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        items = []
+        for a in self.store.list():
+            d = a.to_dict()
+            d.pop("pixels_px", None)  # the drag samples and the source pose: GET /api/annotations has them
+            d.pop("world_from_camera", None)
+            d["n_points"] = len(a.points_world)
+            items.append(d)
+        part = {"annotations": items, "projected": self.projected(f)}
+        self._state_cache = (key, part)
+        return part
+
     def state(self, frame: LiveFrame | None = None) -> dict:
         """JSON-ready state of `frame` (default the latest): annotations, tracking status, pose age,
-        latency, fps, warnings, layers, and where each annotation projects in that frame."""
+        latency, fps, warnings, layers, limits, and where each annotation projects in that frame.
+
+        Its size is bounded by the session's limits (about 120 bytes per stored 3D point)."""
         f = frame or self.latest()
         fps = self._fps()
         status = "NO FRAME"
@@ -435,9 +569,26 @@ class LiveSession:
                          "nearest": g.get("nearest"), "nearest_mm": g.get("nearest_mm")},
             "layers": f.layers if f is not None else self.layer_toggles(),
             "image_size": list(self.camera.image_size),
-            "annotations": [a.to_dict() for a in self.store.list()],
-            "projected": self.projected(f),
+            "limits": {"annotations": self.max_annotations, "total_points": self.max_total_points,
+                       "polyline_points": self.max_polyline_points, "drag_samples": self.max_drag_samples},
+            **self._annotations_state(f),
         }
 
     def camera_from_world(self, frame: LiveFrame) -> np.ndarray:
         return invert_transform(frame.world_from_camera)
+
+
+def _cap_points(ann, max_points: int):
+    """The polyline resampled more coarsely (uniform in arc length, ends kept) when it has more than
+    `max_points` points; depth and uncertainty interpolated along the arc length."""
+    pts = ann.points_world
+    if len(pts) <= max_points:
+        return ann
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    # a spacing a hair above length / (max - 1) gives max - 1 whole intervals at most, plus the end point
+    samples, q = resample_polyline(pts, float(s[-1]) / (max_points - 1) * (1.0 + 1e-9))
+    samples, q = samples[:max_points], q[:max_points]
+    samples[-1], q[-1] = pts[-1], s[-1]
+    depth = np.interp(q, s, ann.depth_mm)
+    unc = np.stack([np.interp(q, s, ann.uncertainty_mm[:, k]) for k in range(2)], axis=1)
+    return replace(ann, points_world=samples, depth_mm=depth, uncertainty_mm=unc)

@@ -1,8 +1,18 @@
-"""`endoar serve`: the live AR browser UI on the digital twin (FastAPI + uvicorn, imported lazily)."""
+"""`endoar serve`: the live AR browser UI on the digital twin (FastAPI + uvicorn, imported lazily).
+
+The port is bound here, before the twin is built, so a busy port or a foreign address is one line on stderr and
+exit 2. The first SIGINT / SIGTERM shuts the server down: open connections get `SHUTDOWN_GRACE_S` to finish,
+then the render loop stops. Access rules and limits: docs/security.md, "Browser UI".
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
+import signal
+import socket
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -13,24 +23,80 @@ from endoar.errors import DataError
 
 logger = logging.getLogger(__name__)
 
+#: Seconds open connections get to finish on shut-down before they are cancelled.
+SHUTDOWN_GRACE_S = 2
+#: Most concurrent HTTP connections and WebSockets (503 beyond), largest WebSocket message from a client, bytes.
+MAX_CONNECTIONS = 64
+MAX_WS_MESSAGE_BYTES = 64 * 1024
+
+
+@contextlib.contextmanager
+def _quiet_sigterm():
+    """While serving, SIGTERM outside uvicorn's own handler does nothing: uvicorn shuts down on the first SIGTERM,
+    then re-raises it to the handler it found (this one), so the command returns and cleans up (exit 0) instead
+    of being killed half-way."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: None)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to (host, port), not yet listening (uvicorn listens on it).
+
+    Raises:
+        UserError: the port is in use, the address is not this machine's, or the host name does not resolve.
+    """
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise UserError(f"--host: cannot resolve {host!r} ({exc})") from None
+    family, kind, proto, _, address = infos[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: re-bind over TIME_WAIT
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
+        sock.bind(address)
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise UserError(f"--port: {port} is already in use on {host} (pick another, or 0 for any free port)") from None
+        if exc.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT):
+            raise UserError(f"--host: {host!r} is not an address of this machine ({exc.strerror})") from None
+        if exc.errno == errno.EACCES:
+            raise UserError(f"--port: binding to port {port} is not permitted (ports below 1024 need privileges)") from None
+        raise UserError(f"--host/--port: cannot bind to {host}:{port} ({exc.strerror or exc})") from None
+    return sock
+
 
 def serve(
     host: str = typer.Option("127.0.0.1", "--host", help="Bind address; any non-loopback address needs a token."),
-    port: int = typer.Option(8765, "--port", help="TCP port (0: any free port)."),
+    port: int = typer.Option(8765, "--port", min=0, max=65535, help="TCP port (0: any free port)."),
     token: Optional[str] = typer.Option(None, "--token", help="Access token (generated and printed for a non-loopback host)."),
     scene: str = typer.Option("nasal", "--scene", help="Twin scene: nasal or iladder."),
     size: str = typer.Option("256x256", "--size", help="Image size WIDTHxHEIGHT, px."),
-    fps: float = typer.Option(8.0, "--fps", help="Target frame rate of the live view, Hz."),
+    fps: float = typer.Option(8.0, "--fps", min=0.5, max=60.0, help="Target frame rate of the live view, Hz."),
     image_format: str = typer.Option("jpeg", "--format", help="Streamed frame encoding: jpeg or png."),
-    seed: int = typer.Option(0, "--seed", help="Twin seed."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Twin seed."),
     plan: Optional[Path] = typer.Option(None, "--plan", help="Plan bundle folder (endoar plan import | export): "
                                                              "the twin flies its airway along its planned path, "
                                                              "draws its structures and targets, and the tri-planar "
                                                              "views cut its volume (--scene is then ignored)."),
+    allow_host: Optional[list[str]] = typer.Option(None, "--allow-host",
+                                                   help="A further host name the UI is reached by (repeatable); "
+                                                        "requests naming any other Host are refused (403)."),
 ) -> None:
     """Serve the live augmented view: click to annotate, drag to draw, layer toggles, warnings, tri-planar views.
 
-    Depth is the twin's true (oracle) depth and the pose the twin's true camera pose.
+    Depth is the twin's true (oracle) depth and the pose the twin's true camera pose. Only pages served by
+    this server may use it (Host and Origin checked); off loopback a token is required. Limits: request body
+    64 KiB, 500 drag samples per polyline, 500 points per polyline (1 mm spacing, coarser beyond), 200
+    annotations and 2000 points in all (docs/security.md).
     """
     from endoar.cli.twin import parse_size
 
@@ -47,6 +113,8 @@ def serve(
         raise UserError(f"--format: expected jpeg or png, got {image_format!r}")
     if not 0 <= port <= 65535:
         raise UserError(f"--port: expected 0-65535, got {port}")
+    if not 0.5 <= fps <= 60.0:  # also refuses nan
+        raise UserError(f"--fps: expected a rate in [0.5, 60] Hz, got {fps}")
     w, h = parse_size(size)
     if not is_loopback(host) and not token:
         token = new_token()
@@ -60,17 +128,30 @@ def serve(
             the_plan = read_plan(plan)
         except EndoarError as exc:
             raise UserError(f"--plan: {exc}") from None
-    what = f"plan {plan}" if plan is not None else f"{scene} twin"
-    typer.echo(f"endoar serve: preparing the {what} ({w}x{h}) ...", err=True)
+    sock = bind_socket(host, port)  # before the twin is built: a busy port fails fast
     try:
-        session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan)
-    except DataError as exc:
-        raise UserError(f"--plan: {exc}") from None
-    app = create_app(session, host=host, token=token)
-    shown = "localhost" if is_loopback(host) else host
-    url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
-    typer.echo(f"endoar serve: open {url}", err=True)
-    try:
-        uvicorn.run(app, host=host, port=port, log_level="warning")
+        port = sock.getsockname()[1]
+        what = f"plan {plan}" if plan is not None else f"{scene} twin"
+        typer.echo(f"endoar serve: preparing the {what} ({w}x{h}) ...", err=True)
+        try:
+            session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan)
+        except DataError as exc:
+            raise UserError(f"--plan: {exc}") from None
+        try:
+            app = create_app(session, host=host, token=token, allowed_hosts=allow_host or ())
+            config = uvicorn.Config(app, log_level="warning", timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
+                                    limit_concurrency=MAX_CONNECTIONS, ws_max_size=MAX_WS_MESSAGE_BYTES,
+                                    proxy_headers=False, server_header=False)
+            shown = "localhost" if is_loopback(host) else (f"[{host}]" if ":" in host else host)
+            url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
+            typer.echo(f"endoar serve: open {url}", err=True)
+            with _quiet_sigterm():
+                try:
+                    uvicorn.Server(config).run(sockets=[sock])
+                except KeyboardInterrupt:  # uvicorn re-raises the SIGINT it shut down on: not an error
+                    pass
+            typer.echo("endoar serve: stopped", err=True)
+        finally:
+            session.close()
     finally:
-        session.close()
+        sock.close()

@@ -18,7 +18,7 @@ its CRC or does not decompress is skipped and counted (`corrupt_chunks`), the ch
 (their channels come from the summary of a closed file, or from the `endoar.channels` metadata record the
 recorder writes outside chunks); a torn end stops the stream with everything before it (`truncated`).
 Memory is bounded by one chunk plus a few bytes of index per chunk; every size a file claims is checked
-against the input limits below (MAX_CHUNK_BYTES ..., docs/security_files.md) before anything is allocated.
+against the input limits below (MAX_CHUNK_BYTES ..., docs/security.md, "Files") before anything is allocated.
 
 Log times are the records' `t_ns` (host monotonic clock, ns); the `endoar.clock` metadata record holds
 the wall-clock offset at the start of the recording.
@@ -783,7 +783,7 @@ class RecordingInfo:
         }
 
 
-# Input limits (docs/security_files.md). A crafted file must not exhaust memory or CPU: every size the file
+# Input limits (docs/security.md, "Files"). A crafted file must not exhaust memory or CPU: every size the file
 # claims is checked against these before anything is allocated, decompression is bounded, and going over
 # a limit is a DataError (one line, CLI exit 2), never a MemoryError or a minutes-long loop.
 MAX_RECORD_BYTES = 256 << 20  # one record read into memory (a chunk, or a message outside chunks)
@@ -1226,7 +1226,7 @@ def iter_messages(path, topics: Iterable[str] | str | None = None, *, strict: bo
 
     Raises:
         DataError: not a file, not MCAP, a message on an unknown channel, bad JSON, a size over the input limits
-            (`MAX_CHUNK_BYTES` ...; docs/security_files.md), or truncation/corruption if strict.
+            (`MAX_CHUNK_BYTES` ...; docs/security.md, "Files"), or truncation/corruption if strict.
     """
     return _iter(path, topics, strict, {} if status is None else status)
 

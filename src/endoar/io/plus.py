@@ -89,7 +89,7 @@ _STATUS_TO_PLUS = {ToolStatus.OK: "OK", ToolStatus.MISSING: "INVALID", ToolStatu
 _IDENTITY_TEXT = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"
 _NO_PIXEL_TYPES = {"MET_OTHER", "MET_NONE"}  # PLUS tracker-only files: element size 0, no pixel data
 
-# Input limits (docs/security_files.md): checked before anything is allocated; over a limit is a DataError.
+# Input limits (docs/security.md, "Files"): checked before anything is allocated; over a limit is a DataError.
 MAX_HEADER_BYTES = 256 << 20  # the text header (~600 bytes a frame: 400,000 frames)
 MAX_LINE_BYTES = 1 << 20  # one header line
 MAX_PIXEL_BYTES = 1 << 30  # decoded pixel data of a whole file, absolute (read_plus(max_pixel_bytes=) to change)
@@ -468,7 +468,7 @@ def read_plus(path, reference: str | None = None, *, max_pixel_bytes: int = MAX_
     Raises:
         DataError: missing file, wrong first line, truncated header or pixels, inconsistent DimSize/frames,
             frame without Timestamp, malformed matrix, no transform to `reference`, a pixel-data file outside the
-            header's folder, sizes over the input limits (docs/security_files.md).
+            header's folder, sizes over the input limits (docs/security.md, "Files").
     """
     path = Path(path)
     fmt = plus_format(path)

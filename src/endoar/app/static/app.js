@@ -7,6 +7,8 @@
   const headers = { "Content-Type": "application/json" };
   if (token) headers["X-Endoar-Token"] = token;
   const $ = (id) => document.getElementById(id);
+  // the server's bounds (docs/security.md): a drag sends at most MAX_DRAG_SAMPLES samples, each >= 0.5 px from the last
+  const MAX_DRAG_SAMPLES = 500, MIN_SAMPLE_STEP_PX = 0.5;
   const view = $("view"), sketch = $("sketch");
   const ctx = view.getContext("2d", { willReadFrequently: true }), sctx = sketch.getContext("2d");
   let toggledAt = -1e9, shownFrame = -1, pending = null, decoding = false, lastState = null, receivedAt = 0, annIds = "";
@@ -44,7 +46,11 @@
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
     const ws = new WebSocket(`${proto}//${location.host}/ws${q()}`);
     ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
-    ws.onclose = () => { $("conn").textContent = "disconnected"; $("conn").className = "badge bad"; setTimeout(connect, 1000); };
+    ws.onclose = (ev) => {
+      $("conn").textContent = "disconnected"; $("conn").className = "badge bad";
+      if (ev.code === 1008 || ev.code === 1013) msg(`live view refused (${ev.code}): ${ev.reason}`);
+      setTimeout(connect, ev.code === 1008 ? 5000 : 1000);
+    };
     ws.onmessage = (ev) => {
       const m = JSON.parse(ev.data);
       if (m.type !== "frame") return;
@@ -103,6 +109,11 @@
     const r = view.getBoundingClientRect();
     return [(ev.clientX - r.left) * view.width / r.width - 0.5, (ev.clientY - r.top) * view.height / r.height - 0.5];
   }
+  function thin(points, frames, most) {  // evenly spaced samples, both ends kept
+    if (points.length <= most) return [points, frames];
+    const keep = Array.from({ length: most }, (_, i) => Math.round(i * (points.length - 1) / (most - 1)));
+    return [keep.map((i) => points[i]), keep.map((i) => frames[i])];
+  }
   let drag = null;
   view.addEventListener("pointerdown", (ev) => {
     view.setPointerCapture(ev.pointerId);
@@ -112,7 +123,9 @@
     if (!drag) return;
     if (Math.hypot(ev.clientX - drag.x, ev.clientY - drag.y) > 4) drag.moved = true;
     if (!drag.moved) return;
-    drag.points.push(toPixel(ev)); drag.frames.push(shownFrame);
+    const p = toPixel(ev), prev = drag.points[drag.points.length - 1];
+    if (Math.hypot(p[0] - prev[0], p[1] - prev[1]) < MIN_SAMPLE_STEP_PX) return;  // sub-pixel moves add nothing
+    drag.points.push(p); drag.frames.push(shownFrame);
     sctx.clearRect(0, 0, sketch.width, sketch.height);
     sctx.strokeStyle = "rgba(255,140,0,0.8)"; sctx.lineWidth = 1; sctx.beginPath();
     drag.points.forEach(([u, v], i) => (i ? sctx.lineTo(u + 0.5, v + 0.5) : sctx.moveTo(u + 0.5, v + 0.5)));
@@ -123,7 +136,8 @@
     const d = drag; drag = null;
     sctx.clearRect(0, 0, sketch.width, sketch.height);
     if (d.moved && d.points.length >= 2) {
-      await api("POST", "/api/annotations", { points: d.points, frames: d.frames });
+      const [points, frames] = thin(d.points, d.frames, MAX_DRAG_SAMPLES);
+      await api("POST", "/api/annotations", { points, frames });
     } else {
       const [u, v] = d.points[0];
       await api("POST", "/api/annotations", { u, v, frame: d.frames[0] });
