@@ -208,6 +208,24 @@ def test_feature_lost_on_black_frames_then_relocalises(textures, truth):
     assert ev.n_scored == N_FRAMES - 10 and ev.errors.rmse < 0.1
 
 
+def test_feature_dim_frames_are_not_tracked_below_min_mean_grey(textures, truth):
+    """Frames 50-59 dimmed to 40 % (texture still there): with `min_mean_grey` above their mean they are LOST
+    (no pose from a dim image), and the VO relocalises on frame 60 (without the gate it tracks them: checked
+    when this was written, left out for time)."""
+    images = render_sequence(PINHOLE, plane_scene(textures[0]), truth[:75])
+    for i in range(50, 60):
+        images[i] = (images[i].astype(np.float32) * 0.4).astype(np.uint8)
+    dim_mean = max(float(images[i].mean()) for i in range(50, 60))
+    bright_mean = min(float(images[i].mean()) for i in range(0, 50))
+    gate = 0.5 * (dim_mean + bright_mean)
+    assert dim_mean < gate < bright_mean
+    res = run_vo(images, PINHOLE, fps=FPS, config=VOConfig(min_mean_grey=gate))
+    assert all(f.state is TrackingState.LOST and np.isnan(f.world_from_camera).all() for f in res.frames[50:60])
+    assert all(f.tracked for f in res.frames[:50]) and all(f.tracked for f in res.frames[60:])
+    assert res.n_relocalisations == 1 and res.n_resets == 0
+    assert ate(res, truth[:75]).errors.rmse < 0.1
+
+
 def test_feature_long_blackout_reinitialises_new_segment(textures, truth):
     """Frames 50-89 black: the view has moved too far to relocalise, so after `relocalise_max_frames`
     frames with content a new two-view initialisation starts segment 1 (new frame and scale).

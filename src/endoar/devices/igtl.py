@@ -425,9 +425,8 @@ class IGTLReceiver:
             sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
         except OSError as exc:
             self.last_error = f"connect failed: {exc}"
-            self._warn.warning(
-                "connect", "%s: cannot connect to %s:%d (%s); retrying", self.name, self.host, self.port, exc
-            )
+            # INFO, not WARNING: an absent peer is a state (status, last_error, the CLI's error line), not news
+            logger.info("%s: cannot connect to %s:%d (%s); retrying", self.name, self.host, self.port, exc)
             return None
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
@@ -1225,7 +1224,7 @@ class IGTLClientSender(IGTLSender):
                 sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
             except OSError as exc:
                 self.last_error = f"connect failed: {exc}"
-                self._warn.warning("connect", "%s: cannot connect (%s); retrying", self.name, exc)
+                logger.info("%s: cannot connect (%s); retrying", self.name, exc)  # a state (last_error), see above
                 self._stop.wait(backoff)
                 backoff = min(2 * backoff, hi)
                 continue

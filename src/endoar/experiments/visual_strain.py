@@ -170,7 +170,8 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
                           n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 150,
                           consistency_sigma: float = 4.0, patience_s: float = 3.0, vo_prior: bool = True,
-                          fbg_model: str = "physics", frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
+                          fbg_model: str = "physics", min_mean_grey: float = 35.0,
+                          frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
 
     Args:
@@ -189,10 +190,13 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         fbg_model: "physics" (default): the constant-curvature arc prior from the shifts and the commanded
             pressures, with an RBF ELM on its residual (`fusion.physics.PhysicsELM`; it extrapolates where the
             camera never looked, e.g. in darkness); "elm": the thesis's RBF ELM on the shifts alone.
+        min_mean_grey: the VO does not track, relocalise or initialise on frames darker than this mean grey level
+            (`VOConfig.min_mean_grey`; the tabletop's normal frames are >= 52, dimmed ones fall to 1): poses
+            from a dim image drift while their e_s stays small. 0 = off.
         frame_hook: called with (frame, poses dict of camera poses by source) per camera frame (mosaics).
     """
     from endoar.robot.continuum import SoftRobot
-    from endoar.slam.vo import TrackingState, VisualOdometry
+    from endoar.slam.vo import TrackingState, VOConfig, VisualOdometry
     from endoar.twin.soft_robot import RobotTwin
     from endoar.twin.tabletop import TabletopScene, disturbance_schedule, tabletop_camera
 
@@ -218,7 +222,7 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
     schedule = disturbance_schedule(scenario, duration_s, seed)
     camera = tabletop_camera()
     scene = TabletopScene(seed=seed, camera=camera)
-    vo = VisualOdometry(camera)
+    vo = VisualOdometry(camera, VOConfig(min_mean_grey=min_mean_grey))
     gate = ThesisGate(lower_px=update_gate_px)
     filt = PoseFilter()
     n_gratings, n_chambers = run.shifts_pm.shape[1], run.pressures_kpa.shape[1]

@@ -130,6 +130,10 @@ class VOConfig:
     0.8-1.25x the source keyframe's distance, KLT end within `search_gate_px` of the projection, at least
     `search_min_points` per source keyframe. Recovery: `relocalise_max_frames`, ORB / matching / RANSAC
     settings, `reloc_min_inliers`. Scale: `initial_baseline` (map units of a segment's first baseline).
+    Light: `min_mean_grey` (0 = off): a frame whose working image is darker on average (grey levels of the
+    raw image) is not tracked, nor relocalised or initialised from (LOST / INIT): in a dimmed scene the
+    corners sink into the sensor noise, the pose still fits them with a small e_s and the map built from
+    them drifts (darkness twin: ~4 mm after a relocalisation at 6 % light).
     """
 
     max_width: int = 640
@@ -181,6 +185,7 @@ class VOConfig:
     search_max_angle_deg: float = 25.0
     search_min_points: int = 3
     ba_max_fixed: int = 12
+    min_mean_grey: float = 0.0
 
     def __post_init__(self):
         for name in ("max_width", "n_features", "min_features", "init_min_inliers", "ba_window", "kf_max_interval"):
@@ -516,6 +521,7 @@ class VisualOdometry:
             gray = cv2.resize(gray, self.work_size, interpolation=cv2.INTER_AREA)
         index = len(self._frames)
         cfg = self.config
+        dim = cfg.min_mean_grey > 0 and float(np.mean(gray)) < cfg.min_mean_grey
         valid = valid_region(gray, cfg.dark_threshold, cfg.border_px, self._mask, cfg.bright_threshold)
         if cfg.highpass_sigma_px > 0:
             gray = highpass(gray, cfg.highpass_sigma_px)
@@ -531,13 +537,20 @@ class VisualOdometry:
             if P.shape == (4, 4) and np.all(np.isfinite(P)):
                 prior = invert_transform(P)
         ctx = _Ctx(index, float(t_s), gray, valid, prior)
-        if self._mode == "track":
+        if dim:  # too dark to trust: no tracking, relocalisation or initialisation from this frame
+            if self._mode == "track":
+                frame = self._lose(ctx, 0)
+            else:
+                frame = self._frame(ctx, TrackingState.LOST if self._mode == "lost" else TrackingState.INIT, None, 0)
+            self._ids, self._uv = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+            self._undistort()
+        elif self._mode == "track":
             frame = self._step_track(ctx)
         elif self._mode == "lost":
             frame = self._step_lost(ctx)
         else:
             frame = self._step_init(ctx)
-        if len(self._ids) < cfg.min_features:
+        if not dim and len(self._ids) < cfg.min_features:
             self._top_up(ctx)
         frame = dataclasses.replace(frame, n_tracks=len(self._ids))
         self._frames.append(frame)
