@@ -81,3 +81,17 @@ def test_eval_folder_with_an_unrelated_index_json(sfm_set, tmp_path):
     (tmp_path / "set" / "index.json").write_text("{}")
     with pytest.raises(DataError, match="twin dataset"):  # never writes over a twin dataset's folder
         write_sfm_eval_set(tmp_path / "nowhere", tmp_path / "set")
+
+
+def test_cli_sfm_set_then_eval_brightness(shared_data, tmp_path, capsys):
+    from endoar.cli.entry_points import main
+
+    out = tmp_path / "set"
+    assert main(["depth", "sfm-set", "--segment", str(shared_data / SINUS), "--out", str(out), "--size", "128x128",
+                 "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["frames"] == 35 and doc["out"] == str(out)
+    assert main(["depth", "eval", "--data", str(out), "--path", "brightness", "--alignment", "median", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["n_frames"] == 35 and r["path"] == "brightness" and 0.08 < r["abs_rel"] < 0.13  # (128 px: coarser)
+    assert main(["depth", "sfm-set", "--segment", str(tmp_path / "none"), "--out", str(out), "--json"]) == 2

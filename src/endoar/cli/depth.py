@@ -32,6 +32,7 @@ class Path_(str, Enum):
     thesis = "thesis"
     fused = "fused"
     raw = "raw"
+    brightness = "brightness"
 
 
 class Alignment(str, Enum):
@@ -70,6 +71,9 @@ def train(
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from <OUT>.ckpt when its settings match."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, max=256, help="torch CPU threads (default: torch's)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
+    shading_prior: bool = typer.Option(False, "--shading-prior/--no-shading-prior",
+                                       help="The net corrects the shading prior log(scale / sqrt(grey)) in log depth "
+                                            "(zero-initialised: untrained, it is the brightness heuristic)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Train a depth network with the thesis loss (lambda L1 + (1 - SSIM)/2 + gradient L1, lambda 0.1).
@@ -92,7 +96,7 @@ def train(
     result = train_depth(dirs, out, kind=kind.value, input_style=style, steps=steps, batch_size=batch, lr=lr, size=(w, h),
                          seed=seed, width=width, net_depth=net_depth, generator=generator, augment=augment,
                          invalid=invalid.value, checkpoint_every=checkpoint_every, resume=resume,
-                         progress=progress and not as_json, threads=threads)
+                         progress=progress and not as_json, threads=threads, shading_prior=shading_prior)
     if result.world_size > 1 and int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun only rank 0 reports
     emit(result.to_dict(), as_json, title="depth train")
@@ -105,7 +109,7 @@ def evaluate_cmd(
     model: Optional[Path] = typer.Option(None, "--model", help="Depth model file (default: the committed weights, "
                                          "fused.pt for --path fused, else depth.pt)."),
     style_model: Optional[Path] = typer.Option(None, "--style-model", help="Generator file for --path thesis (default: committed style.pt)."),
-    path: Path_ = typer.Option(Path_.fused, "--path", help="thesis (CycleGAN -> depth net), fused, or raw (depth net on endoscopic frames)."),
+    path: Path_ = typer.Option(Path_.fused, "--path", help="thesis (CycleGAN -> depth net), fused, raw (depth net on endoscopic frames), or brightness (the shading baseline: depth ~ 1 / sqrt(grey))."),
     alignment: Alignment = typer.Option(Alignment.none, "--alignment", help="Top-level abs_rel/rmse_mm/delta1: none (metric "
                                         "depth as predicted, the thesis's protocol) or median (per-image median scaling)."),
     input_style: str = typer.Option("endoscopic", "--input", help="Twin style used as input: endoscopic (default) or synthetic."),
@@ -138,6 +142,28 @@ def evaluate_cmd(
     result = evaluate(data, path=path.value, model=model, style_model=style_model, alignment=alignment.value,
                       input_style=input_style, max_frames=frames, backend=backend.value, resize=resize, threads=threads)
     emit(result.to_dict(), as_json, title=f"depth eval ({path.value})")
+
+
+@app.command("sfm-set")
+def sfm_set(
+    segment: Path = typer.Option(..., "--segment", help="An EndoscopyDepthEstimation-Pytorch segment folder (frames, "
+                                 "structure.ply, view_indexes_per_point, motion.yaml, camera_intrinsics_per_view)."),
+    out: Path = typer.Option(..., "--out", help="Folder to write (rgb/, depth/*.npy, mask.png, camera.json)."),
+    size: str = typer.Option("256x256", "--size", help="Frame size WIDTHxHEIGHT of the field-of-view crop, px."),
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Real frames with sparse ground-truth depth from their SfM reconstruction, as a folder `depth eval` scores
+    (SfM depth has no scale: use --alignment median).
+
+    JSON keys: format, source, unit, size, frames, points_per_frame, points_total, out.
+    """
+    from endoar.depth.sfm_depth import write_sfm_eval_set
+
+    if not segment.is_dir():
+        raise UserError(f"--segment: folder {segment} not found")
+    w, h = parse_wxh(size)
+    doc = write_sfm_eval_set(segment, out, (w, h))
+    emit({**doc, "out": str(out)}, as_json, title="depth sfm-set")
 
 
 @app.command("bench")
