@@ -202,6 +202,8 @@ def finish_gbuffer(points_camera, normals_camera, ids, face_ids, near_mm: float,
     z = points_camera[..., 2]
     with np.errstate(invalid="ignore"):
         bad = (ids < 0) | ~((z >= near_mm * (1 - 1e-6)) & (z <= far_mm))
+    if not bad.any():
+        return GBuffer(points_camera=points_camera, normals_camera=normals_camera, ids=ids, face_ids=face_ids)
     points_camera[bad] = np.nan
     normals_camera[bad] = 0.0
     ids[bad] = -1
@@ -235,6 +237,8 @@ class RaycastBackend:
         self._local = geometry.triangles_world - geometry.centre_world
         self._plane_offset = np.einsum("ij,ij->i", geometry.face_normals_world, self._local[:, 0])
         self._corner_normals32 = geometry.corner_normals_world.astype(np.float32)
+        # (corner, component, face): contiguous rows for the per-component gathers of `render`
+        self._corner_normals_planar = np.ascontiguousarray(self._corner_normals32.transpose(1, 2, 0))
         self._intersect = self._make_intersector()
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
@@ -293,7 +297,8 @@ class RaycastBackend:
             normals: False skips the smooth normals (depth fast path; normals are then 0).
 
         Returns:
-            GBuffer with float64-exact hit points (smooth normals from embree's float32 barycentrics).
+            GBuffer with float64-exact hit points (smooth normals from embree's float32 barycentrics),
+            carrying planar float32 copies of points and normals for the shaders.
         """
         pose = check_transform(world_from_camera, name="world_from_camera")
         rot, origin = pose[:3, :3], pose[:3, 3]
@@ -303,25 +308,36 @@ class RaycastBackend:
         dirs_w = rows_times(rays, rot)  # camera z = 1 rays in world axes
         origin_local = origin - geo.centre_world
         hit, u, v = self._first_hits(origin_local + self.near_mm * dirs_w, dirs_w)
-        hit[~self._ray_ok] = -1
+        if not self._all_rays_ok:
+            hit[~self._ray_ok] = -1
         ok = hit >= 0
-        faces = np.where(ok, hit, 0)
-        n_f = geo.face_normals_world[faces]
+        all_ok = bool(ok.all())
+        faces = hit if all_ok else np.where(ok, hit, 0)
+        n_f = np.take(geo.face_normals_world, faces, axis=0)
         denom = np.einsum("ij,ij->i", n_f, dirs_w)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self._plane_offset[faces] - n_f @ origin_local) / denom  # exact ray-plane, float64
+            t = (np.take(self._plane_offset, faces) - n_f @ origin_local) / denom  # exact ray-plane, float64
         points = t[:, None] * rays
         if normals:
+            # smooth normal = barycentric blend of the corner normals, one component plane at a time
+            # (the same float32 operations, in the same order, as the interleaved form)
             u, v = u.astype(np.float32), v.astype(np.float32)
-            cn = self._corner_normals32[faces]  # (n, 3, 3)
-            ns = cn[:, 0] * (1.0 - u - v)[:, None] + cn[:, 1] * u[:, None] + cn[:, 2] * v[:, None]
+            w0 = 1.0 - u - v
+            cn = self._corner_normals_planar  # (3 corners, 3 comps, F)
+            ns = np.empty((len(faces), 3), dtype=np.float32)
+            for j in range(3):
+                c = np.take(cn[0, j], faces)
+                c *= w0
+                c += np.take(cn[1, j], faces) * u
+                c += np.take(cn[2, j], faces) * v
+                ns[:, j] = c
             flip = np.where(denom > 0, -1.0, 1.0).astype(np.float32)
             ns *= (flip / np.sqrt(np.maximum(np.einsum("ij,ij->i", ns, ns), 1e-24)))[:, None]
             normals_c = rows_times(ns, rot.T.astype(np.float32))  # world -> camera: R^T n
         else:
             normals_c = np.zeros((len(faces), 3), dtype=np.float32)
-        ids = np.where(ok, geo.mesh_ids[faces], -1).astype(np.int16)
-        face_ids = np.where(ok, faces, -1).astype(np.int32)
+        ids = np.take(geo.mesh_ids, faces) if all_ok else np.where(ok, geo.mesh_ids[faces], -1).astype(np.int16)
+        face_ids = faces.astype(np.int32) if all_ok else np.where(ok, faces, -1).astype(np.int32)
         return finish_gbuffer(
             points.reshape(h, w, 3), normals_c.reshape(h, w, 3), ids.reshape(h, w), face_ids.reshape(h, w), self.near_mm, self.far_mm
         )

@@ -98,6 +98,33 @@ def _light_terms(p, n, lights_camera):
     return out
 
 
+class FrameLighting:
+    """What both styles share for one view, computed once: planar points and normals, per-light
+    terms (`_light_terms`) and the irradiance sum max(0, n . l) / r^2 (0 where no surface).
+
+    Args:
+        points_camera: (h, w, 3) hit points, camera frame, mm (NaN where no surface).
+        normals_camera: (h, w, 3) unit normals facing the camera, camera frame.
+        mask: (h, w) bool valid pixels.
+        lights_camera: (L, 3) light positions, camera frame, mm.
+    """
+
+    __slots__ = ("pc", "n", "mask", "all_valid", "lights", "irradiance")
+
+    def __init__(self, points_camera, normals_camera, mask, lights_camera):
+        self.pc = _planar(points_camera)
+        self.n = _planar(normals_camera)
+        self.mask = mask
+        self.all_valid = bool(mask.all())
+        self.lights = _light_terms(self.pc, self.n, lights_camera)
+        e = np.zeros(mask.shape, dtype=np.float32)
+        for _, cos, inv_r2 in self.lights:
+            e += cos * inv_r2
+        if not self.all_valid:
+            e[~mask] = 0.0
+        self.irradiance = e
+
+
 def irradiance(points_camera, normals_camera, mask, lights_camera) -> np.ndarray:
     """Sum over lights of max(0, n . l) / r^2 (1 / mm^2), 0 where no surface.
 
@@ -122,6 +149,18 @@ def encode_gamma(linear, gamma: float = 2.2) -> np.ndarray:
     lut = _gamma_lut(float(gamma))
     idx = np.clip(np.asarray(linear, dtype=np.float32) * 4095.0 + 0.5, 0, 4095).astype(np.int32)
     return lut[idx]
+
+
+def _encode_gamma_planes(planes, gamma: float, order=(0, 1, 2)) -> np.ndarray:
+    """`encode_gamma` of float32 (h, w) planes, interleaved into (h, w, C) uint8 in `order`."""
+    lut = _gamma_lut(float(gamma))
+    out = []
+    for c in order:
+        x = planes[c] * np.float32(4095.0)
+        x += np.float32(0.5)
+        np.clip(x, 0, 4095, out=x)
+        out.append(lut[x.astype(np.int32)])
+    return cv2.merge(out)
 
 
 @functools.lru_cache(maxsize=8)
@@ -167,9 +206,17 @@ def synthetic_radiance(points_camera, normals_camera, mask, lights_camera, style
     return e[..., None] * np.asarray(style.albedo_rgb, dtype=np.float32)
 
 
-def shade_synthetic(points_camera, normals_camera, mask, lights_camera, style: SyntheticStyle = SyntheticStyle()) -> np.ndarray:
-    """Synthetic-style image: (h, w, 3) uint8 RGB (see `synthetic_radiance`)."""
-    return encode_gamma(synthetic_radiance(points_camera, normals_camera, mask, lights_camera, style), style.gamma)
+def shade_synthetic(points_camera, normals_camera, mask, lights_camera, style: SyntheticStyle = SyntheticStyle(),
+                    lighting: FrameLighting | None = None) -> np.ndarray:
+    """Synthetic-style image: (h, w, 3) uint8 RGB (see `synthetic_radiance`).
+
+    `lighting` (this view's `FrameLighting`) reuses the irradiance the endoscopic style also needs.
+    """
+    if lighting is None:
+        lighting = FrameLighting(points_camera, normals_camera, mask, lights_camera)
+    e = lighting.irradiance * np.float32(style.light_power_mm2)
+    albedo = np.asarray(style.albedo_rgb, dtype=np.float32)
+    return _encode_gamma_planes([e * albedo[c] for c in range(3)], style.gamma)
 
 
 # ---------------------------------------------------------------------------------------- texture
