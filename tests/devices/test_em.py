@@ -28,7 +28,6 @@ from endoar.devices.em_field import (
     MeasurementVolume,
     SensorCoils,
     SteelInstrument,
-    _exp_so3,
     dipole_field,
     pose_errors,
     shortest_arc_rotation,
@@ -36,6 +35,7 @@ from endoar.devices.em_field import (
 )
 from endoar.devices.source import Source
 from endoar.errors import DeviceError, EndoarError, ShapeError
+from endoar.geometry.so3 import exp_so3
 from endoar.geometry.transforms import make_transform
 from endoar.streams.records import ToolStatus, TrackingSample
 from endoar.twin.trajectories import Trajectory
@@ -85,7 +85,7 @@ def test_feature_jacobian_matches_finite_differences(solver):
         d = np.zeros(3)
         d[j] = eps
         num_t = (solver._model_jac(t + d, rot)[0] - solver._model_jac(t - d, rot)[0]) / (2 * eps)
-        num_w = (solver._model_jac(t, _exp_so3(d) @ rot)[0] - solver._model_jac(t, _exp_so3(-d) @ rot)[0]) / (2 * eps)
+        num_w = (solver._model_jac(t, exp_so3(d) @ rot)[0] - solver._model_jac(t, exp_so3(-d) @ rot)[0]) / (2 * eps)
         np.testing.assert_allclose(jt[..., j], num_t, rtol=1e-5, atol=1e-9 * np.abs(jt).max())
         np.testing.assert_allclose(jw[..., j], num_w, rtol=1e-5, atol=1e-9 * np.abs(jw).max())
 

@@ -56,6 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from endoar.checks import check_shape
 from endoar.errors import CalibrationError, EndoarError, ShapeError
+from endoar.geometry.so3 import skew
 from endoar.geometry.transforms import average_transforms, check_transform, invert_transform, make_transform
 
 __all__ = [
@@ -281,14 +282,6 @@ def _check_motion(m: _Motions, what: str = "poses") -> None:
 # linear solvers
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 def _translation_ls(aij: np.ndarray, bij: np.ndarray, r_x: np.ndarray) -> np.ndarray:
     """Eq. 2.18 stacked, (R_A - I) t_X = R_X t_B - t_A, by least squares.
 
@@ -308,12 +301,12 @@ def _translation_ls(aij: np.ndarray, bij: np.ndarray, r_x: np.ndarray) -> np.nda
 def _tsai(m: _Motions) -> np.ndarray:
     pa = 2.0 * m.qa_xyzw[:, :3]  # modified Rodrigues vector 2 sin(theta/2) n
     pb = 2.0 * m.qb_xyzw[:, :3]
-    lhs = _skew(pa + pb).reshape(-1, 3)
+    lhs = skew(pa + pb).reshape(-1, 3)
     rhs = (pb - pa).reshape(-1)
     p_prime = np.linalg.lstsq(lhs, rhs, rcond=None)[0]  # tan(theta_X / 2) n_X
     p = 2.0 * p_prime / np.sqrt(1.0 + p_prime @ p_prime)
     pp = p @ p
-    r_x = (1.0 - pp / 2.0) * np.eye(3) + 0.5 * (np.outer(p, p) + np.sqrt(max(4.0 - pp, 0.0)) * _skew(p))
+    r_x = (1.0 - pp / 2.0) * np.eye(3) + 0.5 * (np.outer(p, p) + np.sqrt(max(4.0 - pp, 0.0)) * skew(p))
     u, _, vt = np.linalg.svd(r_x)  # re-orthonormalise against round-off
     r_x = u @ vt
     return make_transform(r_x, _translation_ls(m.aij, m.bij, r_x))
@@ -352,11 +345,11 @@ def _daniilidis(m: _Motions) -> np.ndarray:
     p = len(a)
     t = np.zeros((p, 6, 8))
     t[:, :3, 0] = a - b
-    t[:, :3, 1:4] = _skew(a + b)
+    t[:, :3, 1:4] = skew(a + b)
     t[:, 3:, 0] = a_d - b_d
-    t[:, 3:, 1:4] = _skew(a_d + b_d)
+    t[:, 3:, 1:4] = skew(a_d + b_d)
     t[:, 3:, 4] = a - b
-    t[:, 3:, 5:8] = _skew(a + b)
+    t[:, 3:, 5:8] = skew(a + b)
     _, _, vt = np.linalg.svd(t.reshape(-1, 8), full_matrices=False)
     v1, v2 = vt[-2], vt[-1]
     u1, w1, u2, w2 = v1[:4], v1[4:], v2[:4], v2[4:]
@@ -413,7 +406,7 @@ def _combined(aij, bij, x, length) -> np.ndarray:
 def _so3_left_jacobian(phi: np.ndarray, inverse: bool = False) -> np.ndarray:
     """(..., 3, 3) left Jacobian of SO(3) (or its inverse) at rotation vectors (..., 3)."""
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = _skew(phi)
+    k = skew(phi)
     k2 = k @ k
     small = theta < 1e-6
     th = np.where(small, 1.0, theta)
@@ -465,7 +458,7 @@ class _PairCost:
         jl = _so3_left_jacobian(p[:3])
         ra_t_minus_i = self.ra_t - np.eye(3)
         d_rot = _so3_left_jacobian(log_e, inverse=True) @ (r_x.T @ ra_t_minus_i)  # (P, 3, 3) per w
-        d_tw = r_x.T @ (_skew(v) - self.ra_t @ _skew(rxtb))
+        d_tw = r_x.T @ (skew(v) - self.ra_t @ skew(rxtb))
         jac = np.zeros((len(v), 6, 6))
         jac[:, :3, :3] = d_rot @ jl
         jac[:, 3:, :3] = (d_tw @ jl) / self.length

@@ -48,6 +48,7 @@ from scipy.linalg.lapack import dposv
 
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
+from endoar.geometry.so3 import exp_so3, exp_so3_one, skew
 from endoar.geometry.transforms import check_transform, make_transform
 
 logger = logging.getLogger(__name__)
@@ -95,44 +96,6 @@ def dipole_field(r, moment) -> np.ndarray:
     return ((3.0 * mr * inv_r2 * inv_r3)[..., None]) * r - inv_r3[..., None] * moment
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) rotation vectors -> (..., 3, 3) rotation matrices."""
-    theta2 = np.sum(w * w, axis=-1)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    k = _skew(w)
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
-
-
-def _exp_so3_one(w: np.ndarray) -> np.ndarray:
-    """Rodrigues for one (3,) rotation vector (scalar math; the hot path of a warm solve)."""
-    x, y, z = float(w[0]), float(w[1]), float(w[2])
-    theta2 = x * x + y * y + z * z
-    if theta2 < 1e-16:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-    else:
-        theta = math.sqrt(theta2)
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
-            [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
-            [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)],
-        ]
-    )
-
-
 def _left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3): exp(w + dw) ~= exp(J_l(w) dw) exp(w). (..., 3) -> (..., 3, 3)."""
     theta2 = np.sum(w * w, axis=-1)
@@ -141,7 +104,7 @@ def _left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
     b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / (safe**3))
-    k = _skew(w)
+    k = skew(w)
     return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
@@ -485,7 +448,7 @@ class EMNoise:
         out = np.array(tracker_from_sensor, dtype=np.float64, copy=True)
         if self.orientation_jitter_deg > 0:
             w = rng.standard_normal(3) * (np.radians(self.orientation_jitter_deg) / math.sqrt(3.0))
-            out[:3, :3] = _exp_so3_one(w) @ out[:3, :3]
+            out[:3, :3] = exp_so3_one(w) @ out[:3, :3]
         if self.position_jitter_mm > 0:
             out[:3, 3] += rng.standard_normal(3) * (self.position_jitter_mm / math.sqrt(3.0))
         return out
@@ -715,7 +678,7 @@ class EMPoseSolver:
         self._c_rows = np.tile(self._c, (sensor.n_coils, 1))
         self._m_rows = np.tile(self._m, (sensor.n_coils, 1))
         # rows 0-2 map w to skew(w)^T, rows 3-5 map n to skew(n)^T (flattened 6 x 3 per coil)
-        skew_t = np.swapaxes(_skew(np.eye(3)), -1, -2)  # skew(e_j)^T, (3, 3, 3)
+        skew_t = np.swapaxes(skew(np.eye(3)), -1, -2)  # skew(e_j)^T, (3, 3, 3)
         skew_map = np.zeros((6, 6, 3))
         skew_map[:3, :3, :] = skew_t
         skew_map[3:, 3:, :] = skew_t
@@ -788,7 +751,7 @@ class EMPoseSolver:
             dt = step[:, :3]
             dw = np.einsum("nij,nj->ni", rot[:, :, :2], step[:, 3:]) if five else step[:, 3:]
             t_new = t + dt
-            rot_new = _exp_so3(dw) @ rot
+            rot_new = exp_so3(dw) @ rot
             volt_n, jt_n, jw_n = self._model_jac(t_new, rot_new)
             e_n = ((volt_n - vm) * wts).reshape(nb, -1)
             cost_n = np.einsum("ni,ni->n", e_n, e_n)
@@ -883,7 +846,7 @@ class EMPoseSolver:
             dt = step[:3]
             dw = rot[:, :2] @ step[3:] if five else step[3:]
             t_new = t + dt
-            rot_new = _exp_so3_one(dw) @ rot
+            rot_new = exp_so3_one(dw) @ rot
             if math.sqrt(dt @ dt) < self.tol_mm and math.sqrt(dw @ dw) < tol_rad:
                 t, rot, converged = t_new, rot_new, True  # a step this small cannot change the cost
                 break
@@ -1022,7 +985,7 @@ class EMPoseSolver:
         basis = r0[:, :2] if self.dof == 5 else np.eye(3)
 
         def pose(x):
-            return t0 + x[:3], _exp_so3(basis @ x[3:]) @ r0
+            return t0 + x[:3], exp_so3(basis @ x[3:]) @ r0
 
         def fun(x):
             t, rot = pose(x)

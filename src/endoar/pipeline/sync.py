@@ -49,10 +49,10 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
+from endoar.geometry.so3 import exp_so3_one, log_so3
 from endoar.geometry.transforms import check_transform
 from endoar.streams.records import ToolPose, ToolStatus, TrackingSample
 from endoar.streams.synced import SyncedPose, SyncStatus
@@ -73,43 +73,17 @@ _STATUS_CODES = {ToolStatus.OK: 0, ToolStatus.MISSING: 1, ToolStatus.OUT_OF_VOLU
 _CODE_STATUS = {v: k for k, v in _STATUS_CODES.items()}
 
 
-def _skew(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def _log_so3(r: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (atan2 form: accurate from 0 to near pi)."""
-    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    s = float(np.linalg.norm(v))
-    c = 0.5 * (float(np.trace(r)) - 1.0)
-    theta = float(np.arctan2(s, c))
-    if theta > np.pi - 1e-3:  # axis from the skew part is ill-conditioned near pi
-        return Rotation.from_matrix(r).as_rotvec()
-    if s < 1e-12:
-        return v
-    return v * (theta / s)
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    theta = float(np.linalg.norm(w))
-    k = _skew(w)
-    if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * (k @ k)
-    return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * (k @ k)
-
-
 def _blend(pose0: np.ndarray, pose1: np.ndarray, alpha: float) -> np.ndarray:
     """R0 exp(alpha log(R0^T R1)), t0 + alpha (t1 - t0): SLERP for alpha in [0, 1], constant velocity beyond.
 
-    Hand-written Rodrigues (log/exp) rather than scipy's Rotation: ~15x faster per call here
+    `endoar.geometry.so3`'s hand-written Rodrigues (log/exp) rather than scipy's Rotation: ~15x faster per call here
     (scipy 1.17's per-call overhead is ~0.4 ms per interpolation), and equal to scipy's Slerp
     to 1e-12 rad (tests).
     """
     r0 = pose0[:3, :3]
-    delta = _log_so3(r0.T @ pose1[:3, :3])
+    delta = log_so3(r0.T @ pose1[:3, :3])
     out = np.eye(4)
-    out[:3, :3] = r0 @ _exp_so3(alpha * delta)
+    out[:3, :3] = r0 @ exp_so3_one(alpha * delta)
     out[:3, 3] = pose0[:3, 3] + alpha * (pose1[:3, 3] - pose0[:3, 3])
     return out
 
