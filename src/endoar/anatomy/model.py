@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from endoar.checks import check_shape
 from endoar.errors import DataError, ShapeError
+from endoar.jsonable import to_jsonable
 
 logger = logging.getLogger(__name__)
 
@@ -410,7 +411,7 @@ class Anatomy:
             "centreline_mm": None if self.centreline_mm is None else self.centreline_mm.tolist(),
             "centrelines_mm": {k: v.tolist() for k, v in self.centrelines_mm.items()},
             "notes": list(self.notes),
-            "meta": _jsonable(self.meta),
+            "meta": to_jsonable(self.meta),
         }
 
     # ------------------------------------------------------------------ i/o
@@ -440,7 +441,7 @@ class Anatomy:
             "centreline_mm": None if self.centreline_mm is None else self.centreline_mm.tolist(),
             "centrelines_mm": {k: v.tolist() for k, v in self.centrelines_mm.items()},
             "notes": list(self.notes),
-            "meta": _jsonable(self.meta),
+            "meta": to_jsonable(self.meta),
         }
         path = out / "anatomy.json"
         path.write_text(json.dumps(doc, indent=1))
@@ -510,18 +511,6 @@ def write_ply(path, mesh: trimesh.Trimesh) -> None:
         fh.write(header.encode("ascii"))
         fh.write(v.tobytes())
         fh.write(rec.tobytes())
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 # ---------------------------------------------------------------------- mesh helpers

@@ -25,16 +25,18 @@ from endoar.render.shading import (
     EndoscopicShader,
     EndoscopicStyle,
     ExposureState,
+    FrameLighting,
     SyntheticStyle,
     light_positions_camera,
     shade_synthetic,
 )
 
-__all__ = ["Renderer", "RenderedFrame", "STYLES", "DEFAULT_LIGHT_OFFSETS_MM"]
+__all__ = ["Renderer", "RenderedFrame", "STYLES", "IMPLEMENTATIONS", "DEFAULT_LIGHT_OFFSETS_MM"]
 
 logger = logging.getLogger(__name__)
 
 STYLES = ("synthetic", "endoscopic")
+IMPLEMENTATIONS = ("fast", "reference")
 DEFAULT_LIGHT_OFFSETS_MM = ((1.5, 0.0, 0.0), (-1.5, 0.0, 0.0))
 
 
@@ -107,6 +109,9 @@ class Renderer:
         endoscopic: `EndoscopicStyle` parameters.
         keep_exposure_state: smooth the endoscopic auto-exposure over successive render() calls
             (then a frame depends on the frames before it; call `reset_state()` to restart).
+        implementation: "fast" (default) or "reference": the per-frame ray casting and shading code
+            as it was before the fast path (`endoar.render.reference`; same pixels, slower), for
+            tests and benchmarks.
 
     Attributes:
         backend: "gl" or "raycast", the one in use.
@@ -126,7 +131,11 @@ class Renderer:
         synthetic: SyntheticStyle = SyntheticStyle(),
         endoscopic: EndoscopicStyle = EndoscopicStyle(),
         keep_exposure_state: bool = False,
+        implementation: str = "fast",
     ):
+        if implementation not in IMPLEMENTATIONS:
+            raise ValueError(f"implementation: expected one of {IMPLEMENTATIONS}, got {implementation!r}")
+        self.implementation = implementation
         if backend not in ("auto", "gl", "raycast"):
             raise ValueError(f"backend: expected 'auto', 'gl' or 'raycast', got {backend!r}")
         if not 0.0 < float(near_mm) < float(far_mm):
@@ -171,7 +180,12 @@ class Renderer:
             self._impl.close()
             self._impl = None
         if self._impl is None:
-            self._impl = RaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
+            if implementation == "reference":
+                from endoar.render.reference import ReferenceRaycastBackend
+
+                self._impl = ReferenceRaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
+            else:
+                self._impl = RaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
         self.backend = self._impl.name
         logger.debug("Renderer: %d faces in %d meshes, backend %s", self.geometry.n_faces, len(self.names), self.backend)
 
@@ -212,12 +226,28 @@ class Renderer:
         pose = check_transform(world_from_camera, name="world_from_camera")
         g = self._backend().render(pose)
         rgb, albedo, points_world = {}, None, None
-        if "synthetic" in styles:
-            rgb["synthetic"] = shade_synthetic(g.points_camera, g.normals_camera, g.mask, self.lights_camera, self.synthetic_style)
-        if "endoscopic" in styles:
-            if self._shader is None:
-                self._shader = EndoscopicShader(self.camera, self.endoscopic_style, self.seed)
-            rgb["endoscopic"], albedo, points_world = self._shader.shade(g, pose, self.lights_camera, frame_index, self._exposure)
+        if self.implementation == "reference":
+            from endoar.render.reference import ReferenceEndoscopicShader, reference_shade_synthetic
+
+            if "synthetic" in styles:
+                rgb["synthetic"] = reference_shade_synthetic(g.points_camera, g.normals_camera, g.mask, self.lights_camera,
+                                                             self.synthetic_style)
+            if "endoscopic" in styles:
+                if self._shader is None:
+                    self._shader = ReferenceEndoscopicShader(self.camera, self.endoscopic_style, self.seed)
+                rgb["endoscopic"], albedo, points_world = self._shader.shade(g, pose, self.lights_camera, frame_index,
+                                                                             self._exposure)
+        elif styles:
+            # both styles share the planar G-buffer, the per-light terms and the irradiance
+            lighting = FrameLighting(g.points_camera, g.normals_camera, g.mask, self.lights_camera)
+            if "synthetic" in styles:
+                rgb["synthetic"] = shade_synthetic(g.points_camera, g.normals_camera, g.mask, self.lights_camera,
+                                                   self.synthetic_style, lighting=lighting)
+            if "endoscopic" in styles:
+                if self._shader is None:
+                    self._shader = EndoscopicShader(self.camera, self.endoscopic_style, self.seed)
+                rgb["endoscopic"], albedo, points_world = self._shader.shade(g, pose, self.lights_camera, frame_index,
+                                                                             self._exposure, lighting=lighting)
         if return_points and points_world is None:
             points_world = g.points_camera @ pose[:3, :3].T + pose[:3, 3]
         return RenderedFrame(

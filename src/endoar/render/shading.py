@@ -37,6 +37,7 @@ __all__ = [
     "EndoscopicStyle",
     "EndoscopicShader",
     "ExposureState",
+    "FrameLighting",
     "light_positions_camera",
     "irradiance",
     "synthetic_radiance",
@@ -486,7 +487,9 @@ class EndoscopicShader:
         return tex[:, :3].reshape(shape + (3,)), tex[:, 3].reshape(shape)
 
     def _albedo_planar(self, p, n, footprint=None):
-        """Texture (h, w, 4) float32 (albedo RGB, wetness) at planar points p, normals n (3, h, w)."""
+        """Texture at planar points p, normals n (3, h, w): 4 float32 (h, w) planes (albedo R, G, B,
+        wetness). Each sample is split into planes, so the mip blend and the triplanar weighting run on
+        contiguous rows (the same float32 operations, in the same order, as on interleaved pixels)."""
         wts = n * n
         wts *= wts
         wts *= 1.0 / np.maximum(wts[0] + wts[1] + wts[2], np.float32(1e-12))
@@ -497,7 +500,7 @@ class EndoscopicShader:
             if not np.any(mix1 > 0):
                 mix1 = None
         levels = [(self._tex0f, self.tex0.shape[0])] + ([(self._tex1f, self.tex1.shape[0])] if mix1 is not None else [])
-        out = np.zeros(p.shape[1:] + (4,), dtype=np.float32)
+        out = None
         inv_period = np.float32(1.0 / self.style.texture_period_mm)
         for k, (a0, a1) in enumerate(self._plane_axes):
             u = (p[a0] + self._plane_offsets[k, 0]) * inv_period
@@ -506,17 +509,31 @@ class EndoscopicShader:
             v -= np.floor(v)
             acc = None
             for li, (tex, size) in enumerate(levels):
-                smp = cv2.remap(tex, u * np.float32(size), v * np.float32(size), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+                smp = cv2.split(cv2.remap(tex, u * np.float32(size), v * np.float32(size), cv2.INTER_LINEAR,
+                                          borderMode=cv2.BORDER_WRAP))
                 if li == 0:
-                    acc = smp
+                    acc = list(smp)
                 else:
-                    acc += (smp - acc) * mix1[..., None]
-            acc *= wts[k][..., None]
-            out += acc
+                    for c in range(4):
+                        d = smp[c] - acc[c]
+                        d *= mix1
+                        acc[c] += d
+            for c in range(4):
+                acc[c] *= wts[k]
+            if out is None:
+                out = acc  # 0 + x == x: the first plane's terms start the sums
+            else:
+                for c in range(4):
+                    out[c] += acc[c]
         return out
 
+    def albedo_planar_interleaved(self, p, n, footprint=None):
+        """(h, w, 4) float32 form of `_albedo_planar`."""
+        return cv2.merge(self._albedo_planar(p, n, footprint))
+
     # -- the frame ---------------------------------------------------------------------------------
-    def shade(self, gbuffer, world_from_camera, lights_camera, frame_index: int = 0, state: ExposureState | None = None):
+    def shade(self, gbuffer, world_from_camera, lights_camera, frame_index: int = 0, state: ExposureState | None = None,
+              lighting: FrameLighting | None = None):
         """Endoscopic-style image of one view.
 
         Args:
@@ -525,20 +542,26 @@ class EndoscopicShader:
             lights_camera: (L, 3) light positions, camera frame, mm.
             frame_index: seeds the frame's noise and JPEG quality (with the shader's seed).
             state: auto-exposure memory; None renders the frame stand-alone (no smoothing).
+            lighting: this view's `FrameLighting` when already computed (the synthetic style shares it).
 
         Returns:
             rgb (h, w, 3) uint8, albedo (h, w, 3) float32 (linear, 0 where no surface), points_world
             (h, w, 3) float64 (NaN where no surface).
+
+        The work runs on (h, w) component planes; every value is computed by the same float32
+        operations in the same order as `endoar.render.reference.ReferenceEndoscopicShader` (tested
+        bit for bit).
         """
         s = self.style
         h, w = gbuffer.ids.shape
         mask = gbuffer.mask
+        if lighting is None:
+            lighting = FrameLighting(gbuffer.points_camera, gbuffer.normals_camera, mask, lights_camera)
+        all_valid = lighting.all_valid
         pose = np.asarray(world_from_camera, dtype=np.float64)
         rot, t = pose[:3, :3], pose[:3, 3]
-        pts_c = gbuffer.points_camera
-        points_world = pts_c @ rot.T + t
-        pc = _planar(pts_c)
-        n = _planar(gbuffer.normals_camera)
+        points_world = gbuffer.points_camera @ rot.T + t
+        pc, n = lighting.pc, lighting.n
         r32 = rot.astype(np.float32)
         nw = np.stack([r32[i, 0] * n[0] + r32[i, 1] * n[1] + r32[i, 2] * n[2] for i in range(3)])  # world normals
         # view vector and the footprint of a pixel on the surface: z / f / |cos(view, normal)|
@@ -547,37 +570,57 @@ class EndoscopicShader:
         cos_v = np.abs(_dot(n, view))
         footprint = pc[2] * np.float32(self._footprint_scale) / np.maximum(cos_v, np.float32(0.25))
         tex = self._albedo_planar(_planar(points_world), nw, footprint)
-        albedo = np.ascontiguousarray(tex[..., :3])
-        wet = tex[..., 3]
-        albedo[~mask] = 0.0
+        alb, wet = tex[:3], tex[3]
+        if not all_valid:
+            for c in range(3):
+                alb[c][~mask] = 0.0
 
         # direct light: Lambert + Blinn-Phong specular + broad sheen
-        diffuse = np.zeros((h, w), np.float32)
+        diffuse = lighting.irradiance
         spec = np.zeros((h, w), np.float32)
         shin, sheen_shin = int(round(s.shininess)), int(round(s.sheen_shininess))
-        for ldir, cos, inv_r2 in _light_terms(pc, n, lights_camera):
-            diffuse += cos * inv_r2
+        f_spec, f_sheen = np.float32(s.specular), np.float32(s.sheen)
+        for ldir, cos, inv_r2 in lighting.lights:
             half = ldir + view
             half *= 1.0 / np.maximum(np.sqrt(_dot(half, half)), np.float32(1e-9))
-            nh = np.clip(_dot(n, half), 0.0, 1.0)
+            nh = _dot(n, half)
+            np.clip(nh, 0.0, 1.0, out=nh)
             nh *= cos > 0
-            spec += inv_r2 * (np.float32(s.specular) * _powi(nh, shin) * wet + np.float32(s.sheen) * _powi(nh, sheen_shin))
-        diffuse[~mask] = 0.0
+            a = _powi(nh, shin, inplace=False)
+            a *= f_spec
+            a *= wet
+            b = _powi(nh, sheen_shin, inplace=True)
+            b *= f_sheen
+            a += b
+            a *= inv_r2
+            spec += a
         # indirect light: blurred irradiance, coloured by albedo^2 (one extra bounce)
         small = cv2.resize(diffuse, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
         indirect = cv2.resize(cv2.GaussianBlur(small, (0, 0), max(w, h) / 40.0), (w, h), interpolation=cv2.INTER_LINEAR)
-        power = np.float32(s.light_power_mm2)
-        radiance = albedo * (diffuse[..., None] + (np.float32(s.interreflection) * indirect)[..., None] * albedo)
-        radiance += spec[..., None]
-        radiance *= power * self._light_rgb
-        radiance[~mask] = 0.0
+        indirect *= np.float32(s.interreflection)
+        scale = np.float32(s.light_power_mm2) * self._light_rgb
+        vig = self._vig[..., 0]
+        rad = []
+        for c in range(3):
+            x = indirect * alb[c]
+            x += diffuse
+            x *= alb[c]
+            x += spec
+            x *= scale[c]
+            if not all_valid:
+                x[~mask] = 0.0
+            x *= vig
+            rad.append(x)
 
-        # optics: vignetting (+ honeycomb), blur
-        radiance *= self._vig
-        if s.defocus_sigma_px > 0:
-            radiance = cv2.GaussianBlur(radiance, (0, 0), s.defocus_sigma_px)
-        if self._motion_kernel is not None:
-            radiance = cv2.filter2D(radiance, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
+        # optics: vignetting (+ honeycomb, above), blur
+        if s.defocus_sigma_px > 0 or self._motion_kernel is not None:
+            radiance = cv2.merge(rad)
+            if s.defocus_sigma_px > 0:
+                radiance = cv2.GaussianBlur(radiance, (0, 0), s.defocus_sigma_px)
+            if self._motion_kernel is not None:
+                radiance = cv2.filter2D(radiance, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
+        else:
+            radiance = cv2.merge(rad)
 
         # auto-exposure on the frame's mean luminance inside the field stop
         lum = radiance[..., 0] * _LUMA[0] + radiance[..., 1] * _LUMA[1] + radiance[..., 2] * _LUMA[2]
@@ -598,40 +641,77 @@ class EndoscopicShader:
         rng = np.random.default_rng([self.seed, int(frame_index), 0xF4A3E])
         n_px = h * w * 3
         start = int(rng.integers(0, len(self._noise_pool) - n_px))
-        z = self._noise_pool[start : start + n_px].reshape(h, w, 3)
-        np.maximum(radiance, 0.0, out=radiance)
-        radiance += np.sqrt(np.float32(s.shot_noise) * radiance + np.float32(s.read_noise**2)) * z
+        z = cv2.split(self._noise_pool[start : start + n_px].reshape(h, w, 3))
+        rad = list(cv2.split(radiance))
+        f_shot, f_read2 = np.float32(s.shot_noise), np.float32(s.read_noise**2)
+        for c in range(3):
+            x = rad[c]
+            np.maximum(x, 0.0, out=x)
+            sd = x * f_shot
+            sd += f_read2
+            np.sqrt(sd, out=sd)
+            sd *= z[c]
+            x += sd
 
         # highlights bleed into all channels (sensor saturation: bright mucosa turns pinkish white),
         # then a soft shoulder above the knee, lateral chromatic aberration, field stop
         k = np.float32(s.tone_knee)
         if s.highlight_desaturation > 0:
-            peak = np.maximum(np.maximum(radiance[..., 0], radiance[..., 1]), radiance[..., 2])
-            radiance += (np.float32(s.highlight_desaturation) * np.maximum(peak - k, 0.0))[..., None]
-        over = np.maximum(radiance - k, 0.0)
-        tone = np.minimum(radiance, k)
-        tone += (1.0 - k) * (1.0 - np.exp(-over / (1.0 - k)))
+            peak = np.maximum(np.maximum(rad[0], rad[1]), rad[2])
+            peak -= k
+            np.maximum(peak, 0.0, out=peak)
+            peak *= np.float32(s.highlight_desaturation)
+            for c in range(3):
+                rad[c] += peak
+        one_k = 1.0 - k
+        tone = []
+        for c in range(3):
+            x = rad[c]
+            over = x - k
+            np.maximum(over, 0.0, out=over)
+            np.negative(over, out=over)
+            over /= one_k
+            np.exp(over, out=over)
+            np.subtract(1.0, over, out=over)
+            over *= one_k
+            np.minimum(x, k, out=x)
+            x += over
+            tone.append(x)
         if self._ca_maps is not None:
             for ch, (mx, my) in zip((0, 2), self._ca_maps):
-                tone[..., ch] = cv2.remap(np.ascontiguousarray(tone[..., ch]), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        tone *= self._stop[..., None]
-        rgb = encode_gamma(tone, s.gamma)
+                tone[ch] = cv2.remap(tone[ch], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        stop = self._stop
+        for c in range(3):
+            tone[c] *= stop
+        albedo = cv2.merge(alb)
         if s.jpeg_quality:
+            bgr = _encode_gamma_planes(tone, s.gamma, order=(2, 1, 0))
             q = int(rng.integers(int(s.jpeg_quality[0]), int(s.jpeg_quality[1]) + 1))
-            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, q])
-            if ok:
-                rgb = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, q])
+            rgb = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) if ok else bgr[..., ::-1].copy()
+        else:
+            rgb = _encode_gamma_planes(tone, s.gamma)
         return rgb, albedo, points_world
 
 
-def _powi(x, n: int):
-    """x ** n for a non-negative integer n by repeated squaring (much faster than np.power)."""
+def _powi(x, n: int, inplace: bool = False):
+    """x ** n for a non-negative integer n by repeated squaring (much faster than np.power).
+
+    With `inplace`, x is overwritten (used as the squaring buffer); the result is the same.
+    """
     result = None
-    base = x
+    base = x if inplace else None
     while n > 0:
         if n & 1:
-            result = base.copy() if result is None else result * base
+            src = x if base is None else base
+            if result is None:
+                result = src.copy()
+            else:
+                result *= src
         n >>= 1
         if n:
-            base = base * base
+            if base is None:
+                base = x * x
+            else:
+                np.multiply(base, base, out=base)
     return np.ones_like(x) if result is None else result

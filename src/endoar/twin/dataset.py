@@ -52,16 +52,21 @@ DATASET_VERSION = 1
 DEPTH_UNITS_PER_MM = 1000.0
 _FORMAT = "endoar.twin.dataset"
 _STYLES = ("synthetic", "endoscopic")
-_PNG_PARAMS = None  # filled lazily (cv2 constants)
+_PNG_PARAMS: dict = {}  # implementation -> cv2.imwrite parameters, filled lazily (cv2 constants)
 
 
-def _png_params():
-    global _PNG_PARAMS
-    if _PNG_PARAMS is None:
+def _png_params(implementation: str = "fast"):
+    """PNG encoder settings: zlib level 1 and, on the fast path, the 'sub' row filter only (measured
+    ~1.6x faster to encode than libpng's adaptive filter choice here, files ~5-10 % larger; lossless
+    either way, so the decoded pixels are the same)."""
+    if implementation not in _PNG_PARAMS:
         import cv2
 
-        _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    return _PNG_PARAMS
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        if implementation == "fast" and hasattr(cv2, "IMWRITE_PNG_FILTER"):
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+        _PNG_PARAMS[implementation] = params
+    return _PNG_PARAMS[implementation]
 
 
 # ---------------------------------------------------------------------- encodings
@@ -182,22 +187,24 @@ def _build_scene(config: dict):
     if anatomy is None:
         anatomy = load_scene_anatomy(config["scene"], config["phantom_seed"])
     scope = VirtualEndoscope.default(image_size=tuple(config["size"]))
-    return TwinScene(anatomy, scope, backend=config["backend"], seed=config["seed"])
+    options = {"implementation": config["implementation"]} if config.get("implementation", "fast") != "fast" else {}
+    return TwinScene(anatomy, scope, backend=config["backend"], seed=config["seed"], **options)
 
 
 class _FrameWriter:
     """Encodes and writes PNGs on a background thread (cv2 releases the GIL), so the next frame
     renders meanwhile; at most `max_pending` frames wait in memory. `drain()` waits and re-raises."""
 
-    def __init__(self, max_pending: int = 4):
+    def __init__(self, max_pending: int = 4, implementation: str = "fast"):
         from concurrent.futures import ThreadPoolExecutor
 
+        self._params = _png_params(implementation)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-png")
         self._pending: list = []
         self._max = int(max_pending)
 
     def submit(self, jobs: list[tuple[Path, np.ndarray]]) -> None:
-        self._pending.append(self._pool.submit(_write_pngs, jobs))
+        self._pending.append(self._pool.submit(_write_pngs, jobs, self._params))
         while len(self._pending) > self._max:
             self._pending.pop(0).result()
 
@@ -212,11 +219,12 @@ class _FrameWriter:
             self._pool.shutdown(wait=True)
 
 
-def _write_pngs(jobs: list[tuple[Path, np.ndarray]]) -> None:
+def _write_pngs(jobs: list[tuple[Path, np.ndarray]], params=None) -> None:
     import cv2
 
+    params = _png_params() if params is None else params
     for path, img in jobs:
-        if not cv2.imwrite(str(path), img, _png_params()):
+        if not cv2.imwrite(str(path), img, params):
             raise DataError(f"could not write {path}")
 
 
@@ -250,7 +258,7 @@ def _render_frame(scene, config: dict, i: int, pose: np.ndarray, writer: _FrameW
 def _worker_task(task: tuple[list[int], np.ndarray]) -> list[dict]:
     """Render and write one chunk of consecutive frames; returns after its files are on disk."""
     indices, poses = task
-    writer = _WORKER.setdefault("writer", _FrameWriter())
+    writer = _WORKER.setdefault("writer", _FrameWriter(implementation=_WORKER["config"].get("implementation", "fast")))
     entries = [_render_frame(_WORKER["scene"], _WORKER["config"], i, p, writer) for i, p in zip(indices, poses)]
     writer.drain()
     return entries
@@ -298,6 +306,7 @@ def write_dataset(
     flythrough_fraction: float = 0.5,
     start_method: str = "spawn",
     scene_factory=None,
+    implementation: str = "fast",
 ) -> dict:
     """Render a seeded dataset into `out_dir` (layout: module docstring, docs/dataset_format.md).
 
@@ -320,6 +329,8 @@ def write_dataset(
             "fork" only when no GL context exists in this process).
         scene_factory: optional picklable callable(config dict) -> a scene with `render(pose,
             frame_index, styles)`, `anatomy`, `endoscope`, `backend` (tests, custom scenes).
+        implementation: "fast" or "reference" (the renderer's per-frame code and PNG settings as
+            before the fast path; same pixels, slower: bench/bench_render.py compares them).
 
     Returns:
         {"frames", "frames_per_s", "out", "seconds", "backend"}: frames/s over the whole call
@@ -344,6 +355,8 @@ def write_dataset(
     for st in styles:
         if st not in _STYLES:
             raise ValueError(f"styles: expected names from {_STYLES}, got {st!r}")
+    if implementation not in ("fast", "reference"):
+        raise ValueError(f"implementation: expected 'fast' or 'reference', got {implementation!r}")
     w, h = _parse_size(size)
     pseed = int(seed if phantom_seed is None else phantom_seed)
     out = Path(out_dir)
@@ -355,6 +368,7 @@ def write_dataset(
         "scene": scene_name, "seed": int(seed), "phantom_seed": pseed, "backend": backend, "size": [w, h],
         "styles": list(styles), "normals": bool(normals), "ids": bool(ids), "out": str(out),
         "scene_factory": scene_factory, "log_level": logging.getLogger("endoar").getEffectiveLevel(),
+        "implementation": implementation,
     }
     if workers == 1:
         main_scene = _build_scene(config)
@@ -388,7 +402,7 @@ def write_dataset(
         bar = tqdm(total=n, desc=f"twin {scene_name}", unit="frame", dynamic_ncols=True)
     try:
         if main_scene is not None:
-            writer = _FrameWriter()
+            writer = _FrameWriter(implementation=implementation)
             try:
                 for i in range(n):
                     entries.append(_render_frame(main_scene, config, i, traj.world_from_camera[i], writer))
