@@ -331,3 +331,45 @@ def test_exact_depth_occlusion_hides_a_point_just_behind_an_edge():
     assert _occluded(depth, pixel, behind, 0.25, 0.0, window=1)[0]
     on_surface = np.array([10.1])
     assert not _occluded(depth, pixel, on_surface, 0.25, 0.0, window=1)[0]
+
+
+def _occluded_reference(depth_map, pixels, z, tol_mm, rel, window):
+    """The per-point definition (the loop `_occluded` had before it was vectorised)."""
+    h, w = depth_map.shape
+    out = np.zeros(len(z), dtype=bool)
+    for i, ((u, v), zi) in enumerate(zip(pixels, z)):
+        if not np.isfinite(u + v):
+            continue
+        iu, iv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
+        if not (0 <= iu < w and 0 <= iv < h):
+            continue
+        if window == 1:
+            u0, v0 = int(np.clip(np.floor(u), 0, w - 2)), int(np.clip(np.floor(v), 0, h - 2))
+            quad = depth_map[v0:v0 + 2, u0:u0 + 2]
+            fu, fv = float(np.clip(u - u0, 0, 1)), float(np.clip(v - v0, 0, 1))
+            if np.all(np.isfinite(quad) & (quad > 0)):
+                s = (1 - fv) * ((1 - fu) * quad[0, 0] + fu * quad[0, 1]) + fv * ((1 - fu) * quad[1, 0] + fu * quad[1, 1])
+                out[i] = zi > s + tol_mm + rel * s
+                continue
+            patch = quad[np.isfinite(quad) & (quad > 0)]
+        else:
+            patch = depth_map[max(0, iv - 1):iv + 2, max(0, iu - 1):iu + 2]
+            patch = patch[np.isfinite(patch) & (patch > 0)]
+        if len(patch):
+            out[i] = zi > patch.max() + tol_mm + (rel * patch.max())
+    return out
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_vectorised_occlusion_equals_the_per_point_definition(rng, window):
+    from endoar.ar.annotations import _occluded
+
+    depth = rng.uniform(5.0, 20.0, (40, 50))
+    depth[rng.random(depth.shape) < 0.15] = np.nan
+    depth[rng.random(depth.shape) < 0.05] = 0.0
+    pix = np.c_[rng.uniform(-2, 52, 3000), rng.uniform(-2, 42, 3000)]
+    pix[::97] = np.nan
+    z = rng.uniform(3.0, 25.0, 3000)
+    got = _occluded(depth, pix, z, 1.0, 0.05, window)
+    assert np.array_equal(got, _occluded_reference(depth, pix, z, 1.0, 0.05, window))
+    assert 0.1 < got.mean() < 0.9  # both outcomes exercised

@@ -527,35 +527,42 @@ class ProjectedAnnotation(NamedTuple):
 
 def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: float, rel: float,
               window: int = 3) -> np.ndarray:
-    """True where the point lies behind the surface around its pixel.
+    """True where the point lies behind the surface around its pixel (vectorised over the points).
 
     window 3: the surface is the 3x3 max of the finite depths (lenient: for network depth, whose edges are soft);
     window 1: the depth bilinearly interpolated at the point's sub-pixel position (for exact depth; where a
-    neighbour is invalid, the max of the finite ones)."""
+    neighbour is invalid, the max of the finite ones). No finite depth around the pixel: not occluded."""
     h, w = depth_map.shape
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
     out = np.zeros(len(z), dtype=bool)
-    for i, ((u, v), zi) in enumerate(zip(pixels, z)):
-        if not np.isfinite(u + v):
-            continue
-        iu, iv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
-        if not (0 <= iu < w and 0 <= iv < h):
-            continue
-        if window == 1:
-            u0, v0 = int(np.clip(np.floor(u), 0, w - 2)), int(np.clip(np.floor(v), 0, h - 2))
-            quad = depth_map[v0:v0 + 2, u0:u0 + 2]
-            fu, fv = float(np.clip(u - u0, 0, 1)), float(np.clip(v - v0, 0, 1))
-            if np.all(np.isfinite(quad) & (quad > 0)):
-                surface = float((1 - fv) * ((1 - fu) * quad[0, 0] + fu * quad[0, 1]) + fv * ((1 - fu) * quad[1, 0] + fu * quad[1, 1]))
-                out[i] = zi > surface + tol_mm + rel * surface
-                continue
-            patch = quad[np.isfinite(quad) & (quad > 0)]
-        else:
-            patch = depth_map[max(0, iv - 1):iv + 2, max(0, iu - 1):iu + 2]
-            patch = patch[np.isfinite(patch) & (patch > 0)]
-        if len(patch) == 0:
-            continue  # no evidence of occlusion
-        surface = float(patch.max())
-        out[i] = zi > surface + tol_mm + rel * surface
+    u, v = pixels[:, 0], pixels[:, 1]
+    ok = np.isfinite(u + v)
+    iu = np.floor(np.where(ok, u, -1.0) + 0.5).astype(np.int64)
+    iv = np.floor(np.where(ok, v, -1.0) + 0.5).astype(np.int64)
+    ok &= (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    if not ok.any():
+        return out
+    valid = np.isfinite(depth_map) & (depth_map > 0)
+    dm = np.where(valid, depth_map, -np.inf)  # invalid depths never win a max
+    idx = np.flatnonzero(ok)
+    if window == 1:
+        uu, vv = u[idx], v[idx]
+        u0 = np.clip(np.floor(uu), 0, w - 2).astype(np.int64)
+        v0 = np.clip(np.floor(vv), 0, h - 2).astype(np.int64)
+        quad = np.stack([dm[v0, u0], dm[v0, u0 + 1], dm[v0 + 1, u0], dm[v0 + 1, u0 + 1]], axis=1)  # (n, 4)
+        fu, fv = np.clip(uu - u0, 0, 1), np.clip(vv - v0, 0, 1)
+        wts = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], axis=1)
+        full = np.all(np.isfinite(quad), axis=1)
+        bilinear = np.sum(np.where(np.isfinite(quad), quad, 0.0) * wts, axis=1)
+        surface = np.where(full, bilinear, quad.max(axis=1))
+    else:
+        offsets = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+        neigh = [dm[np.clip(iv[idx] + dv, 0, h - 1), np.clip(iu[idx] + du, 0, w - 1)]
+                 for dv, du in offsets]  # clipping repeats an edge pixel: the max is unchanged
+        surface = np.max(np.stack(neigh, axis=1), axis=1)
+    has = np.isfinite(surface)
+    out[idx[has]] = z[idx[has]] > surface[has] + tol_mm + rel * surface[has]
     return out
 
 
