@@ -8,7 +8,15 @@ Measures, in one process, per backend: depth-only frames/s (`render_depth`) and 
 frames/s (`render`), plus the GL-vs-raycast depth agreement on the same poses and the process's peak
 resident memory. Wall-clock fps depend on what else runs on the machine, so the CPU time of the
 process per frame (all its threads, llvmpipe's rasteriser threads included) is reported beside them
-with the 1-minute load average. Writes DIR/render.json and prints a table.
+with the 1-minute load average.
+
+Then the dataset path (issue 12): `write_dataset("nasal", N, 256x256, depth + both styles)` with the
+fast per-frame code against the reference (the code it replaced, `implementation="reference"`:
+`endoar.render.reference` and the old PNG settings), measured in the same run, alternating, with
+workers=1 and workers=2: whole-run frames/s (set-up included, as `twin dataset --json` reports),
+steady-state frames/s of the per-frame loop (render + queue the PNG writes, workers=1), per-stage
+CPU ms (ray casting, synthetic, endoscopic, PNG encoding) and the ratio fast / reference; and that the
+two paths wrote the same pixels. Writes DIR/render.json and prints a table.
 """
 
 from __future__ import annotations
@@ -82,6 +90,123 @@ def timed(fn, items) -> tuple[float, float, list]:
     return time.perf_counter() - t0, time.process_time() - c0, out
 
 
+def _stage_cpu_ms(implementation: str, size: int, n: int) -> dict:
+    """Per-stage CPU ms/frame (median) of one implementation on the dataset's first n poses."""
+    import cv2
+
+    from endoar.render.shading import FrameLighting, shade_synthetic
+    from endoar.twin.dataset import _png_params, dataset_trajectory, encode_depth_png
+    from endoar.twin.scene import TwinScene
+
+    opts = {} if implementation == "fast" else {"implementation": "reference"}
+    scene = TwinScene.nasal(seed=1, backend="raycast", image_size=(size, size), **opts)
+    traj, _ = dataset_trajectory(scene.anatomy, n, seed=1)
+    r = scene.renderer
+    times: dict = {}
+
+    def tm(key, fn, *a, **kw):
+        c = time.process_time()
+        out = fn(*a, **kw)
+        times.setdefault(key, []).append(1e3 * (time.process_time() - c))
+        return out
+
+    if implementation == "reference":
+        from endoar.render.reference import ReferenceEndoscopicShader, reference_shade_synthetic
+
+        shader = ReferenceEndoscopicShader(r.camera, r.endoscopic_style, r.seed)
+    else:
+        from endoar.render.shading import EndoscopicShader
+
+        shader = EndoscopicShader(r.camera, r.endoscopic_style, r.seed)
+    params = _png_params(implementation)
+    for i, pose in enumerate(traj.world_from_camera):
+        g = tm("raycast", r._impl.render, pose)
+        if implementation == "reference":
+            syn = tm("synthetic", reference_shade_synthetic, g.points_camera, g.normals_camera, g.mask, r.lights_camera,
+                     r.synthetic_style)
+            endo = tm("endoscopic", shader.shade, g, pose, r.lights_camera, i, None)[0]
+        else:
+            c = time.process_time()
+            lighting = FrameLighting(g.points_camera, g.normals_camera, g.mask, r.lights_camera)
+            syn = shade_synthetic(g.points_camera, g.normals_camera, g.mask, r.lights_camera, r.synthetic_style, lighting=lighting)
+            times.setdefault("synthetic", []).append(1e3 * (time.process_time() - c))
+            endo = tm("endoscopic", shader.shade, g, pose, r.lights_camera, i, None, lighting=lighting)[0]
+        depth = encode_depth_png(scene.endoscope.clip_depth(g.depth_mm))
+
+        def encode_all():
+            for img in (cv2.cvtColor(syn, cv2.COLOR_RGB2BGR), cv2.cvtColor(endo, cv2.COLOR_RGB2BGR), depth):
+                cv2.imencode(".png", img, params)
+
+        tm("png", encode_all)
+    scene.close()
+    return {k: round(float(np.median(v[1:] if len(v) > 1 else v)), 2) for k, v in times.items()}
+
+
+def _steady_fps(implementation: str, size: int, n: int, out: Path) -> float:
+    """Frames/s of the dataset writer's per-frame loop (workers=1), scene set-up excluded."""
+    from endoar.twin.dataset import _build_scene, _FrameWriter, _render_frame, dataset_trajectory
+
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"scene": "nasal", "seed": 1, "phantom_seed": 1, "backend": "auto", "size": [size, size],
+              "styles": ["synthetic", "endoscopic"], "normals": False, "ids": False, "out": str(out),
+              "scene_factory": None, "implementation": implementation}
+    for sub in ("synthetic", "endoscopic", "depth"):
+        (out / sub).mkdir(exist_ok=True)
+    scene = _build_scene(config)
+    traj, _ = dataset_trajectory(scene.anatomy, n, seed=1)
+    writer = _FrameWriter(implementation=implementation)
+    _render_frame(scene, config, 0, traj.world_from_camera[0], writer)  # warm-up: texture, caches
+    writer.drain()
+    t0 = time.perf_counter()
+    for i in range(1, n):
+        _render_frame(scene, config, i, traj.world_from_camera[i], writer)
+    writer.close()
+    seconds = time.perf_counter() - t0
+    scene.close()
+    return (n - 1) / seconds
+
+
+def bench_dataset(n: int, size: int, out: Path) -> dict:
+    """The dataset path, fast vs reference, alternating in one run (see the module docstring)."""
+    import shutil
+    import tempfile
+
+    import cv2
+
+    from endoar.twin.dataset import write_dataset
+
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_render_", dir=out))
+    res = {impl: {} for impl in ("reference", "fast")}
+    try:
+        for impl in ("reference", "fast"):  # warm the per-process caches (phantom, texture) for both alike
+            write_dataset("nasal", 2, tmp / f"warm_{impl}", seed=1, size=(size, size), progress=False, implementation=impl)
+        for workers in (1, 2):
+            for impl in ("reference", "fast"):
+                s = write_dataset("nasal", n, tmp / f"{impl}_w{workers}", seed=1, workers=workers, size=(size, size),
+                                  progress=False, implementation=impl)
+                res[impl][f"whole_run_workers{workers}_fps"] = round(s["frames_per_s"], 2)
+                res[impl][f"whole_run_workers{workers}_s"] = round(s["seconds"], 2)
+        same = True
+        for rel in sorted(p.relative_to(tmp / "reference_w1") for p in (tmp / "reference_w1").rglob("*.png")):
+            imgs = [cv2.imread(str(tmp / d / rel), cv2.IMREAD_UNCHANGED) for d in ("reference_w1", "fast_w1", "fast_w2")]
+            same &= all(np.array_equal(imgs[0], b) for b in imgs[1:])
+        for impl in ("reference", "fast"):
+            res[impl]["steady_workers1_fps"] = round(_steady_fps(impl, size, min(n, 120), tmp / f"{impl}_steady"), 2)
+        for impl in ("reference", "fast"):
+            res[impl]["stage_cpu_ms"] = _stage_cpu_ms(impl, size, min(n, 40))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    keys = ("whole_run_workers1_fps", "whole_run_workers2_fps", "steady_workers1_fps")
+    return {
+        "scene": "nasal", "size": size, "frames": n, "styles": ["synthetic", "endoscopic"], "depth": True,
+        **res,
+        "speedup": {k: round(res["fast"][k] / res["reference"][k], 2) for k in keys},
+        "same_pixels": bool(same),
+        "target_fps": 50.0,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder for render.json")
@@ -89,6 +214,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="frames per measurement (default 60, quick 8)")
     ap.add_argument("--size", type=int, default=256, help="image width = height, px")
     ap.add_argument("--voxel-mm", type=float, default=0.5, help="phantom voxel size (0.5 mm: ~110k faces, 1.0: ~28k)")
+    ap.add_argument("--dataset-frames", type=int, default=None, help="frames per dataset run (default 200, quick 12)")
+    ap.add_argument("--skip-backends", action="store_true", help="only the dataset comparison")
     args = ap.parse_args(argv)
     n = args.frames or (8 if args.quick else 60)
 
@@ -101,7 +228,7 @@ def main(argv=None) -> int:
     n_faces = int(sum(len(m.faces) for m in meshes.values()))
     results = {"backends": {}}
     depths = {}
-    for backend in ("gl", "raycast"):
+    for backend in () if args.skip_backends else ("gl", "raycast"):
         t0 = time.perf_counter()
         r = Renderer(meshes, camera, backend=backend)
         init_s = time.perf_counter() - t0
@@ -142,6 +269,7 @@ def main(argv=None) -> int:
             "p99_abs_depth_diff_mm_worst_frame": float(np.max(p99)),
             "validity_agreement_min": float(np.min(valids)),
         }
+    results["dataset"] = bench_dataset(args.dataset_frames or (12 if args.quick else 200), args.size, args.out)
     results.update(
         {
             "scene": scene_name,
@@ -179,6 +307,13 @@ def main(argv=None) -> int:
             f"GL vs raycast: median |dz| {oa['median_abs_depth_diff_mm']:.2e} mm (worst frame), "
             f"p99 {oa['p99_abs_depth_diff_mm_worst_frame']:.3f} mm, validity agreement >= {oa['validity_agreement_min']:.4f}"
         )
+    ds = results["dataset"]
+    print(f"dataset path, nasal, {ds['size']}x{ds['size']}, depth + both styles, {ds['frames']} frames (fps; ratio fast/reference):")
+    for key in ("whole_run_workers1_fps", "whole_run_workers2_fps", "steady_workers1_fps"):
+        print(f"  {key:<24} reference {ds['reference'][key]:>7.1f}   fast {ds['fast'][key]:>7.1f}   x{ds['speedup'][key]:.2f}")
+    print("  per-stage CPU ms/frame   " + "  ".join(f"{k} {ds['reference']['stage_cpu_ms'][k]:.1f} -> {v:.1f}"
+                                               for k, v in ds["fast"]["stage_cpu_ms"].items()))
+    print(f"  same pixels: {ds['same_pixels']}")
     print(f"peak RSS {results['peak_rss_mb']} MB -> {args.out / 'render.json'}")
     return 0
 
