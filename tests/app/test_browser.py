@@ -57,6 +57,9 @@ def _wait(cond, timeout_s: float, what: str):
 @pytest.fixture(scope="module")
 def served():
     session = LiveSession("nasal", (128, 128), fps=8.0, image_format="png", speed_mm_s=3.0)
+    # paused from its first frame: the click lands on trajectory frame 0 however long the page takes to load, so
+    # the frames checked after it are the same on every machine (the test resumes the scope after the click)
+    session.set_paused(True)
     app = create_app(session, host="127.0.0.1")
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -122,6 +125,7 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
             page.wait_for_function("document.querySelectorAll('#annotations li').length === 1", timeout=60_000)
             assert page.locator("#count").inner_text() == "1"
             (ann,) = session.store.list()
+            session.set_paused(False)  # the scope flies on from the frame clicked on
             p0 = ann.points_world[0].copy()
             assert abs(ann.pixels_px[0][0] - u) <= 1 and abs(ann.pixels_px[0][1] - v) <= 1
             assert float(session.anatomy.clearance_mm(p0[None])[0]) < 0.1  # on the airway wall
@@ -205,6 +209,7 @@ def test_click_annotates_and_annotation_stays_on_surface(served):
         first_px = drawn if first_px is None else first_px
         moved = max(moved, float(np.linalg.norm(drawn - first_px)))
         checked += 1
+    print(f"annotation visible in {checked} of {len(frames)} later frames, behind a fold in {behind}")
     assert checked >= 10, f"annotation visible in only {checked} of {len(frames)} later frames"
     assert behind <= 0.2 * checked, f"drawn although behind the wall in {behind} of {checked} frames"
     assert moved > 1.0, "the scope did not move the annotation on screen: nothing was tested"
