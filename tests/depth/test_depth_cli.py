@@ -145,3 +145,36 @@ def test_exception_subprocess_exit_2():
     proc = subprocess.run([sys.executable, "-m", "endoar.cli.entry_points", "depth", "eval", "--data", "/nonexistent", "--json"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stdout == "" and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+class _LookupEstimator:
+    """Predicts each toy frame's own ground truth (found by its image), with `fill_mm` where there is none."""
+
+    path, backend = "oracle", "numpy"
+
+    def __init__(self, toy, fill_mm):
+        twin = TwinDataset(toy)
+        self.table = {twin[i]["rgb_endoscopic"].tobytes(): twin[i]["depth_mm"] for i in range(len(twin))}
+        self.fill_mm = fill_mm
+
+    def estimate_batch(self, rgbs):
+        from endoar.depth.infer import DepthPrediction
+
+        out = []
+        for rgb in rgbs:
+            d = self.table[np.ascontiguousarray(rgb).tobytes()].astype(np.float32)
+            out.append(DepthPrediction(np.where(np.isfinite(d), d, self.fill_mm).astype(np.float32), {}, "oracle", "numpy"))
+        return out
+
+
+def test_feature_whole_field_of_view_scores(toy):
+    """Issue 12: scores on the pixels with ground truth and on the whole field of view (no ground truth = far)."""
+    from endoar.depth.evaluate import evaluate
+    from endoar.depth.infer import DEPTH_RANGE_MM
+
+    perfect = evaluate(toy, estimator=_LookupEstimator(toy, DEPTH_RANGE_MM[1]), run_size=None).to_dict()
+    assert perfect["nrmse"] == pytest.approx(0.0, abs=1e-6) and perfect["fov"]["nrmse"] == pytest.approx(0.0, abs=1e-6)
+    assert perfect["fov"]["ssim"] == pytest.approx(1.0, abs=1e-6)
+    near_where_far = evaluate(toy, estimator=_LookupEstimator(toy, 5.0), run_size=None).to_dict()
+    assert near_where_far["nrmse"] == pytest.approx(0.0, abs=1e-6)  # the top level cannot see those pixels
+    assert near_where_far["fov"]["nrmse"] > 0.01 and near_where_far["fov"]["ssim"] < 1.0 - 1e-3

@@ -7,7 +7,9 @@
     as Table 4.1 (0.8310 +- 0.0655, 0.3224 +- 0.0773);
   - abs-rel, RMSE (mm) and delta1 both on the metric prediction ("none") and after per-image median
     scaling ("median": s = median(gt) / median(pred), the SCARED / C3VD convention); the top level
-    carries the `alignment` asked for.
+    carries the `alignment` asked for. On a twin dataset `fov` adds SSIM / NRMSE over the whole field of view:
+    pixels without ground truth (beyond the 25 mm range) count as far, prediction and truth clamped to the range,
+    as the thesis's 0.01-25 mm normalisation implies; the top level scores pixels with ground truth only.
   Folders: a twin dataset (`endoar twin dataset`; its `endoscopic` frames are the input, the stand-in
   for real video, and pixels outside the scope's circular field stop are not scored), or a plain
   folder of `rgb/*.png` with `depth/<same name>.png` (uint16, micrometres, 0 invalid) or `.npy`
@@ -310,6 +312,7 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
     Raises:
         DataError: unusable folder or model files. ValueError: bad path / alignment.
     """
+    from endoar.depth.infer import DEPTH_RANGE_MM
     from endoar.depth.metrics import ALIGNMENTS, THESIS_TABLE_4_1, aggregate, depth_metrics
 
     if alignment not in ALIGNMENTS:
@@ -335,13 +338,19 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
     t_pred = time.perf_counter()
     preds, _ = predict_frames(estimator, rgbs, run_size=run_size)
     pred_s = time.perf_counter() - t_pred
-    rows_none, rows_median, per_frame = [], [], []
+    rows_none, rows_median, rows_fov, per_frame = [], [], [], []
     valid_fracs = []
+    near, far = DEPTH_RANGE_MM
     for k, (p, g, m) in enumerate(zip(preds, gts, masks)):
         if m is not None:
             p = np.where(m, p, np.nan)
         a = depth_metrics(p, g, m, alignment="none")
         b = depth_metrics(p, g, m, alignment="median")
+        if frames.kind == "twin":  # the whole field of view: no ground truth = beyond the range, clamped to it
+            fov = np.ones(g.shape, dtype=bool) if m is None else m
+            g_fov = np.clip(np.where(np.isfinite(g) & (g > 0), g, far), near, far)
+            p_fov = np.clip(np.where(np.isfinite(p), p, far), near, far)
+            rows_fov.append(depth_metrics(np.where(fov, p_fov, np.nan), np.where(fov, g_fov, np.nan), fov))
         rows_none.append(a)
         rows_median.append(b)
         valid_fracs.append(a["n_valid"] / g.size)
@@ -354,6 +363,12 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
     median = {**{k: agg_median[k] for k in _SUB_KEYS}, "scale_mean": float(scales.mean()) if scales.size else math.nan,
               "scale_std": float(scales.std()) if scales.size else math.nan}
     metrics = agg_none if alignment == "none" else agg_median
+    if rows_fov:
+        agg_fov = aggregate(rows_fov)
+        metrics = {**metrics, "fov": {k: agg_fov[k] for k in ("ssim", "ssim_std", "nrmse", "nrmse_std")},
+                   "scored": "ssim / nrmse / abs_rel at the top level: pixels with ground truth within the range "
+                             "(inside the field stop); 'fov': the whole field stop, no ground truth = far, both "
+                             "clamped to the range"}
     h, w = next(iter(sizes))
     info = {
         "path": path,
