@@ -51,6 +51,7 @@ def test_state_endpoint(client, session):
     assert s["warnings"]["level"] in ("OK", "CAUTION", "DANGER")
     assert s["warnings"]["nearest_mm"] > 0
     assert set(s["layers"]) == {"annotations", "structures", "path", "hud"}
+    assert s["depth_source"].startswith("oracle") and s["pose_source"].startswith("truth")  # said, not hidden
     np.testing.assert_allclose(s["tip_world_mm"], session.latest().world_from_camera[:3, 3], atol=1e-3)
 
 

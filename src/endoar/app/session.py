@@ -564,6 +564,7 @@ class LiveSession:
             "latency_ms": None if f is None else round(f.latency_ms, 2),
             "fps": None if not np.isfinite(fps) else round(fps, 2),
             "depth_source": "oracle (twin ground truth)",
+            "pose_source": "truth (the twin's camera pose; EM tracking runs in ar live / ar run)",
             "tip_world_mm": tip,
             "warnings": {"level": g.get("level", "UNKNOWN"), "message": g.get("message", ""),
                          "nearest": g.get("nearest"), "nearest_mm": g.get("nearest_mm")},
