@@ -49,6 +49,7 @@ def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
     assert data["annotation_rpe_mm"] < 1.0  # the scripted annotation stays on the wall
     assert data["slicer"]["transforms_sent"] == data["slicer"]["frames_sent"] == 30
     assert {"p50_ms", "p95_ms"} <= data["latency"]["overlay"].keys()
+    assert 0 < data["processing_ms_p50"] <= data["processing_ms_p95"] and data["peak_rss_mb"] > 100
     assert data["latency"]["capture_to_display"]["p50_ms"] > data["latency"]["video_latency_ms"]
     assert len(read_video(rec)) == 30 and len(read_tracking(rec)) > 30  # 40 Hz tracker, 20 Hz video
     import trimesh

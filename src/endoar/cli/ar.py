@@ -122,7 +122,9 @@ def live(
     JSON keys: n_frames, n_not_ok, n_annotations, annotation_rpe_mm (RMS error of the scripted annotation
     against its true projection while in view, mm on the re-projected plane, eq. 2.24), latency (per-stage p50/p95 ms,
     capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
-    meshes (STL files written); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
+    meshes (STL files written); processing_ms_p50 / processing_ms_p95 (measured CPU time of the pipeline per frame
+    without the twin's rendering, depth inference included on the frames that start one), peak_rss_mb (of this
+    process); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
     views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
     --review.
     """
@@ -174,8 +176,11 @@ def live(
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
 
+            processing_ms: list[float] = []
+
             def on_result(r) -> None:
                 progress.advance(task)
+                processing_ms.append(sum(v for k, v in r.stage_ms.items() if k != "render"))
                 if plan_views is not None:
                     plan_views.update(r.pose.world_from_tool, r.t_ns / 1e9, r.overlay, ok=r.pose.ok)
                 if realtime:
@@ -189,6 +194,7 @@ def live(
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
+            **_processing_summary(processing_ms),
         }
         data.update(_finish_plan_outputs(twin.anatomy, the_plan, plan_views, tip_path, review, pipe.annotations,
                                          patient_from_tracker=None, source="endoar ar live"))
@@ -207,6 +213,18 @@ def live(
               "capture->depth p50 (ms)": lat["capture_to_depth"]["p50_ms"], "slicer": data["slicer"],
               "record": data["record"]}, False, title="ar live")
 
+
+
+def _processing_summary(processing_ms: list) -> dict:
+    """p50 / p95 of the per-frame processing time, ms, and the process's peak resident memory, MB (Linux)."""
+    import resource
+
+    import numpy as np
+
+    times = np.asarray(processing_ms, dtype=np.float64)
+    return {"processing_ms_p50": float(np.percentile(times, 50)) if times.size else None,
+            "processing_ms_p95": float(np.percentile(times, 95)) if times.size else None,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
 def _load_plan(path: Optional[Path]):
