@@ -29,23 +29,8 @@ from endoar.app.server import MAX_BODY_BYTES, AccessPolicy, create_app  # noqa: 
 from endoar.app.session import (MAX_ANNOTATIONS, MAX_DRAG_SAMPLES, MAX_POLYLINE_POINTS,  # noqa: E402
                                 MAX_TOTAL_POINTS, LimitError, LiveSession, StoreFullError)
 
-BASE = "http://127.0.0.1:8765"
+BASE = "http://127.0.0.1:8765"  # as tests/app/conftest.py: the Host the server checks
 WS = "ws://127.0.0.1:8765/ws"
-
-
-@pytest.fixture(scope="module")
-def session():
-    s = LiveSession("nasal", (96, 96), fps=8.0, image_format="png")
-    s.step()
-    yield s
-    s.close()
-
-
-@pytest.fixture()
-def client(session):
-    session.store.clear()
-    session.set_paused(False)
-    return TestClient(create_app(session, start_loop=False), base_url=BASE)
 
 
 def _valid(session):

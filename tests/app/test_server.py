@@ -13,23 +13,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from endoar.app.server import TokenAuth, create_app, is_loopback  # noqa: E402
 from endoar.app.session import LiveSession  # noqa: E402
 
-BASE = "http://127.0.0.1:8765"  # the Host the server checks (TestClient's default "testserver" is refused)
-
-
-@pytest.fixture(scope="module")
-def session():
-    s = LiveSession("nasal", (96, 96), fps=8.0, image_format="png")
-    s.step()
-    s.step()
-    yield s
-    s.close()
-
-
-@pytest.fixture()
-def client(session):
-    session.store.clear()
-    session.set_paused(False)
-    return TestClient(create_app(session, start_loop=False), base_url=BASE)
+BASE = "http://127.0.0.1:8765"  # as tests/app/conftest.py: the Host the server checks
 
 
 def _valid_pixels(session, n, rng):

@@ -798,6 +798,7 @@ _ZSTD_MAX_WINDOW = 1 << 27  # zstd's default decoder window limit (128 MiB), set
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OPS_DATA = (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE)  # records that may sit inside a chunk or outside
 _OPS_SKIPPED = {0x07, 0x08, 0x09, 0x0A, 0x0B, 0x0D, 0x0E}  # indexes, attachments, statistics, summary offsets
 _RESYNC_BYTES = re.compile(b"[\\x06\\x0f]")
 _CHANNEL_TABLE = "endoar.channels"  # metadata record: the channel table, outside chunks (recovery of later chunks)
@@ -1102,6 +1103,18 @@ def _iter(path, topics, strict: bool, status: dict) -> Iterator[RecordedMessage]
                 return RecordedMessage(ch.topic, name, log_time, payload, seq)
             return RecordedMessage(ch.topic, name, log_time, None, seq, data)
 
+        def data_record(op: int, cursor: _Cursor):
+            """A message, channel or schema record, inside a chunk or not: the message (or None), tables updated."""
+            if op == _OP_MESSAGE:
+                return message(*_parse_message(cursor))
+            if op == _OP_CHANNEL:
+                cid, ch = _parse_channel(cursor)
+                channels[cid] = ch
+            else:
+                sid, name = _parse_schema(cursor)
+                schemas[sid] = name
+            return None
+
         pos = len(_MCAP_MAGIC)
         why_end = None
         while True:
@@ -1153,17 +1166,11 @@ def _iter(path, topics, strict: bool, status: dict) -> Iterator[RecordedMessage]
                             if ilen > len(data) - inner - 9:
                                 raise _Corrupt(f"record inside the chunk runs past it (length {ilen})")
                             icur = _Cursor(view, inner + 9, inner + 9 + ilen)
-                            if iop == _OP_MESSAGE:
-                                msg = message(*_parse_message(icur))
+                            if iop in _OPS_DATA:
+                                msg = data_record(iop, icur)
                                 if msg is not None:
                                     status["n"] += 1
                                     yield msg
-                            elif iop == _OP_CHANNEL:
-                                cid, ch = _parse_channel(icur)
-                                channels[cid] = ch
-                            elif iop == _OP_SCHEMA:
-                                sid, name = _parse_schema(icur)
-                                schemas[sid] = name
                             elif iop < 0x80:
                                 raise _Corrupt(f"opcode {iop:#04x} inside a chunk")
                             inner += 9 + ilen
@@ -1171,17 +1178,11 @@ def _iter(path, topics, strict: bool, status: dict) -> Iterator[RecordedMessage]
                         scan.corrupt(pos, str(exc))
                     finally:
                         data = view = icur = None  # free this chunk before the next is decompressed
-                elif op == _OP_MESSAGE:
-                    msg = message(*_parse_message(cur))
+                elif op in _OPS_DATA:
+                    msg = data_record(op, cur)
                     if msg is not None:
                         status["n"] += 1
                         yield msg
-                elif op == _OP_CHANNEL:
-                    cid, ch = _parse_channel(cur)
-                    channels[cid] = ch
-                elif op == _OP_SCHEMA:
-                    sid, name = _parse_schema(cur)
-                    schemas[sid] = name
                 elif op == _OP_METADATA:
                     name = cur.text()
                     meta = cur.mapping()
