@@ -27,7 +27,7 @@ from starlette.websockets import WebSocketDisconnect  # noqa: E402
 
 from endoar.app.server import MAX_BODY_BYTES, AccessPolicy, create_app  # noqa: E402
 from endoar.app.session import (MAX_ANNOTATIONS, MAX_DRAG_SAMPLES, MAX_POLYLINE_POINTS,  # noqa: E402
-                                MAX_TOTAL_POINTS, LimitError, LiveSession, StoreFullError)
+                                MAX_TOTAL_POINTS, LimitError, StoreFullError)
 
 BASE = "http://127.0.0.1:8765"  # as tests/app/conftest.py: the Host the server checks
 WS = "ws://127.0.0.1:8765/ws"

@@ -11,7 +11,6 @@ pytest.importorskip("httpx2", reason="starlette's TestClient needs httpx2")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from endoar.app.server import TokenAuth, create_app, is_loopback  # noqa: E402
-from endoar.app.session import LiveSession  # noqa: E402
 
 BASE = "http://127.0.0.1:8765"  # as tests/app/conftest.py: the Host the server checks
 
