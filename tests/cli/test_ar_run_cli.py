@@ -11,7 +11,7 @@ import pytest
 
 from endoar.cli.entry_points import main
 from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
-from endoar.devices.em_field import SensorCoils
+from endoar.devices.em import SensorCoils
 from endoar.devices.video import SimulatedEndoscopeSource
 from endoar.geometry.transforms import invert_transform
 from endoar.io.mcap import McapRecorder

@@ -21,7 +21,7 @@ from endoar.devices.em import (
     evaluate_static_accuracy,
     score,
 )
-from endoar.devices.em_field import (
+from endoar.devices.em import (
     EMNoise,
     EMPoseSolver,
     FieldGenerator,

@@ -11,7 +11,7 @@ import pytest
 from endoar.ar.annotations import AnnotationStore, place_annotation
 from endoar.ar.overlay import OverlayLayers
 from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
-from endoar.devices.em_field import SensorCoils
+from endoar.devices.em import SensorCoils
 from endoar.devices.video import SimulatedEndoscopeSource, VideoCaptureSource
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.transforms import invert_transform

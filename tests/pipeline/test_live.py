@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from endoar.devices.em import EMToolSpec, SimulatedEMTracker
-from endoar.devices.em_field import SensorCoils
+from endoar.devices.em import SensorCoils
 from endoar.ar.overlay import OverlayLayers
 from endoar.errors import FrameError
 from endoar.geometry.transforms import invert_transform

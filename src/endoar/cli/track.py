@@ -40,7 +40,7 @@ def sim(
         SimulatedEMTracker,
         score,
     )
-    from endoar.devices.em_field import steel_instrument_near
+    from endoar.devices.em import steel_instrument_near
     from endoar.geometry.transforms import invert_transform
     from endoar.io.mcap import McapRecorder
     from endoar.streams.records import ToolPose, TrackingSample

@@ -54,7 +54,7 @@ from endoar.calibration.handeye import HandEyeCalibration, calibrate_handeye
 from endoar.calibration.pivot import PivotCalibration, calibrate_pivot
 from endoar.calibration.temporal import TimeOffset, estimate_time_offset
 from endoar.devices.em import AURORA_LIKE_LATENCY_S, DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
-from endoar.devices.em_field import SensorCoils
+from endoar.devices.em import SensorCoils
 from endoar.errors import CalibrationError, DataError, FrameError, RegistrationError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import (

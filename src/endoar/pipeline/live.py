@@ -174,7 +174,7 @@ class LiveTwinPipeline:
                  recorder=None, bridge=None, on_frame: Callable[[LiveResult], None] | None = None, seed: int = 0,
                  warp: bool = True, layers: OverlayLayers | None = None, guidance="auto", camera: CameraModel | None = None):
         from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
-        from endoar.devices.em_field import SensorCoils
+        from endoar.devices.em import SensorCoils
 
         if depth_path not in DEPTH_PATHS:
             raise ValueError(f"depth_path: expected one of {list(DEPTH_PATHS)}, got {depth_path!r}")

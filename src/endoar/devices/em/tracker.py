@@ -1,32 +1,5 @@
-"""Simulated electromagnetic tracker (Aurora-like) implementing the `Source` protocol.
-
-Physics and solver live in `endoar.devices.em_field` (thesis eqs. 2.8-2.10). Per frame, for every
-tool, `SimulatedEMTracker`:
-
-1. takes the sensor's true pose at the measurement time `tau_k = start + k / rate_hz`
-   (`tracker_from_sensor = tracker_from_body @ body_from_sensor`);
-2. jitters it (sensor micro-motion), computes the coil voltages of the field generator's dipoles,
-   adds the secondary field of any steel instrument (`distortion`) and voltage noise;
-3. solves the pose by least squares, warm-started from the tool's previous solution (cold start from
-   the coarse grid after a dropout or a failed/flagged warm solve);
-4. reports a `ToolPose` with status OK, DISTORTED (normalised residual `quality` above
-   `distortion_threshold`, or no convergence: pose kept), OUT_OF_VOLUME (solved position outside the
-   measurement volume: pose kept; no signal or a non-finite solve: NaN pose) or MISSING (dropout:
-   NaN pose).
-
-Time: the sample arrives on the host `latency_s` (+ transport jitter >= 0) after its measurement:
-`t_ns = t0_ns + round((tau_k - start + latency_s + jitter_k) * 1e9)`, `device_time_s = tau_k - start`.
-So the pose a sample reports at host time t is the truth at t - latency_s. With `realtime=False` this
-runs as fast as it can on that simulated clock (`t0_ns` = `now_ns()` when iteration starts, unless
-given); with `realtime=True` it sleeps until each sample's host time and stamps `t_ns = now_ns()`.
-The thesis puts EM ~80 ms behind optical tracking (`AURORA_LIKE_LATENCY_S`); the default is 0.
-
-Ground truth for scoring: `iter_with_truth()` yields `(sample, EMTruth)`; `sample_truth(frame_number)`
-looks up the latest run's truth; `score(samples, truths)` gives the headline figures.
-
-Every iteration replays the session from the start with the same `seed` (noise, dropouts and timing
-jitter come from independent streams, so e.g. changing the latency leaves the noise unchanged).
-"""
+"""The simulated EM tracker (thesis section 2.2.2): a Source of TrackingSample from a trajectory, with the
+physics of `field`, the distortion of `distortion` and the solver of `solver`; and its scoring."""
 
 from __future__ import annotations
 
@@ -39,14 +12,9 @@ from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from endoar.devices.em_field import (
-    EMNoise,
-    EMPoseSolver,
-    FieldGenerator,
-    SensorCoils,
-    SteelInstrument,
-    pose_errors,
-)
+from endoar.devices.em.distortion import SteelInstrument
+from endoar.devices.em.field import EMNoise, FieldGenerator, SensorCoils, pose_errors
+from endoar.devices.em.solver import EMPoseSolver
 from endoar.errors import DeviceError, ShapeError
 from endoar.geometry.transforms import check_transform, interpolate_transforms, make_transform
 from endoar.streams.records import ToolPose, ToolStatus, TrackingSample, now_ns
