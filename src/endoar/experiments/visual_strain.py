@@ -6,8 +6,12 @@ and updated only while the VO is trustworthy (e_s <= 1.4 px and tracking OK), fr
 (eq. 3.18, sign fixed, SLERP) and an SE(3) error-state Kalman filter fuse VO and FBG poses (the filter estimates
 the FBG model's slowly drifting offset while the VO sees, e.g. when the robot's base moves, which no strain
 sensor can feel, and holds it while the VO is blind). After a loss the VO relocalises from the FBG pose, mapped
-into its map by the segment's anchor. Every source is scored
-against the twin's truth after a Sim(3) alignment (Umeyama, eq. 3.19) of its whole trajectory, at the camera frames.
+into its map by the segment's anchor. The VO is not run on frames darker than `min_mean_grey` (mean grey level):
+while the light fades out and back in, its corners sink into the sensor noise, the pose still fits them with a
+small e_s, and a relocalisation or map built then drifts (darkness twin, seed 1: the VO back at 6 % light ended
+~4 mm off its pre-darkness frame for the rest of the run; gated at 35 it stops at ~25 % light and restarts at
+~30 % as a new segment, re-anchored to the fused path). Every source is scored against the twin's truth after
+a Sim(3) alignment (Umeyama, eq. 3.19) of its whole trajectory, at the camera frames.
 
 Metric scale and frame of the VO: from the robot's kinematics, as a real system would have it: the constant-
 curvature formula from the commanded pressures (no gravity, no hysteresis: the model the robot controller knows)
@@ -170,7 +174,7 @@ def _elm_covariance(position_std_mm: float, orientation_std_deg: float) -> np.nd
 def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, seed: int = 0, *,
                           n_init: int = 450, update_gate_px: float = 1.4, anchor_frames: int = 150,
                           consistency_sigma: float = 4.0, patience_s: float = 3.0, vo_prior: bool = True,
-                          fbg_model: str = "physics", min_mean_grey: float = 35.0,
+                          fbg_model: str = "elm", min_mean_grey: float = 35.0,
                           frame_hook: Callable | None = None, progress: bool = False) -> FusionRun:
     """Run one visual-strain fusion experiment on the twin (see the module docstring).
 
@@ -187,9 +191,12 @@ def run_fusion_experiment(scenario: str = "normal", duration_s: float = 200.0, s
         patience_s: a disagreement lasting longer than this is taken as FBG drift, and the VO is learned again.
         vo_prior: give the VO the FBG pose (mapped into its current map by the segment's anchor) as the prior
             it relocalises from after a loss (the camera moves while it is covered or dark).
-        fbg_model: "physics" (default): the constant-curvature arc prior from the shifts and the commanded
-            pressures, with an RBF ELM on its residual (`fusion.physics.PhysicsELM`; it extrapolates where the
-            camera never looked, e.g. in darkness); "elm": the thesis's RBF ELM on the shifts alone.
+        fbg_model: "elm" (default): the thesis's RBF ELM on the shifts alone; "physics": the constant-curvature
+            arc prior from the shifts and the commanded pressures with an RBF ELM on its residual
+            (`fusion.physics.PhysicsELM`). The arc prior extrapolates far better in the base frame, but the VO
+            labels live in the kinematic anchor's frame (scaled ~1.6x about the tip's mean position on the
+            twin: the pressure kinematics overstate the small initial bends), where an arc from the base origin
+            does not fit them; on darkness (seed 1, 200 s) it scored fusion RMSE 1.04 mm against 0.76 mm.
         min_mean_grey: the VO does not track, relocalise or initialise on frames darker than this mean grey level
             (`VOConfig.min_mean_grey`; the tabletop's normal frames are >= 52, dimmed ones fall to 1): poses
             from a dim image drift while their e_s stays small. 0 = off.
