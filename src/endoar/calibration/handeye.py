@@ -56,7 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from endoar.checks import check_shape
 from endoar.errors import CalibrationError, EndoarError, ShapeError
-from endoar.geometry.so3 import skew
+from endoar.geometry.so3 import left_jacobian_inverse_so3, left_jacobian_so3, skew
 from endoar.geometry.transforms import average_transforms, check_transform, invert_transform, make_transform
 
 __all__ = [
@@ -403,21 +403,6 @@ def _combined(aij, bij, x, length) -> np.ndarray:
     return np.sqrt(np.sum(rv**2, axis=1) + np.sum(t**2, axis=1) / length**2)
 
 
-def _so3_left_jacobian(phi: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """(..., 3, 3) left Jacobian of SO(3) (or its inverse) at rotation vectors (..., 3)."""
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = skew(phi)
-    k2 = k @ k
-    small = theta < 1e-6
-    th = np.where(small, 1.0, theta)
-    if inverse:
-        c = np.where(small, 1.0 / 12.0, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)))
-        return np.eye(3) - 0.5 * k + c * k2
-    a = np.where(small, 0.5, (1.0 - np.cos(th)) / th**2)
-    b = np.where(small, 1.0 / 6.0, (th - np.sin(th)) / th**3)
-    return np.eye(3) + a * k + b * k2
-
-
 class _PairCost:
     """Residuals `[log R_E, t_E / L]` of all pairs and their analytic Jacobian, X = (exp(p) R_0, t).
 
@@ -455,9 +440,9 @@ class _PairCost:
 
     def jac(self, p: np.ndarray) -> np.ndarray:
         r_x, rxtb, v, log_e, _ = self._eval(p)
-        jl = _so3_left_jacobian(p[:3])
+        jl = left_jacobian_so3(p[:3])
         ra_t_minus_i = self.ra_t - np.eye(3)
-        d_rot = _so3_left_jacobian(log_e, inverse=True) @ (r_x.T @ ra_t_minus_i)  # (P, 3, 3) per w
+        d_rot = left_jacobian_inverse_so3(log_e) @ (r_x.T @ ra_t_minus_i)  # (P, 3, 3) per w
         d_tw = r_x.T @ (skew(v) - self.ra_t @ skew(rxtb))
         jac = np.zeros((len(v), 6, 6))
         jac[:, :3, :3] = d_rot @ jl

@@ -1,5 +1,5 @@
-"""SO(3) in closed form: the skew matrix, the exponential (Rodrigues) and the logarithm, the one place endoar
-writes them by hand.
+"""SO(3) in closed form: the skew matrix, the exponential (Rodrigues), the logarithm and the left Jacobian (and its
+inverse), the one place endoar writes them by hand.
 
 Hand-written rather than `scipy.spatial.transform.Rotation` where they run per sample in hot loops (the sync's
 pose interpolation, the EM solver's iterations): scipy's per-call overhead (~0.1-0.4 ms) is 10-50x these. Anything
@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["skew", "exp_so3", "exp_so3_one", "log_so3"]
+__all__ = ["skew", "exp_so3", "exp_so3_one", "log_so3", "left_jacobian_so3", "left_jacobian_inverse_so3"]
 
 
 def skew(v) -> np.ndarray:
@@ -69,3 +69,28 @@ def log_so3(r) -> np.ndarray:
     if s < 1e-12:
         return v
     return v * (theta / s)
+
+
+def left_jacobian_so3(w) -> np.ndarray:
+    """Left Jacobian of SO(3), exp(w + dw) ~= exp(J_l(w) dw) exp(w): (..., 3) rotation vectors -> (..., 3, 3)
+    (series below 1e-6 rad). Used by the Gauss-Newton solvers (EM pose, bundle adjustment, hand-eye)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta2 = np.sum(w * w, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / (safe**3))
+    k = skew(w)
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def left_jacobian_inverse_so3(w) -> np.ndarray:
+    """Inverse of `left_jacobian_so3`: (..., 3) -> (..., 3, 3) (series below 1e-6 rad; singular at 2 pi)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = np.sqrt(np.sum(w * w, axis=-1))
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    c = np.where(small, 1.0 / 12.0, 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    k = skew(w)
+    return np.eye(3) - 0.5 * k + c[..., None, None] * (k @ k)

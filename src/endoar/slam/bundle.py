@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
+from endoar.geometry.so3 import left_jacobian_so3, skew
 
 __all__ = ["BundleResult", "bundle_adjust", "reprojection_residuals"]
 
@@ -59,27 +60,6 @@ class BundleResult:
             "rms_after_px": float(self.rms_after_px),
             "n_evaluations": int(self.n_evaluations),
         }
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    s = np.zeros(v.shape[:-1] + (3, 3))
-    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
-    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
-    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
-    return s
-
-
-def _left_jacobian(phi: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors -> (..., 3, 3) left Jacobians of SO(3): d exp(phi) ~ exp(J_l dphi) exp(phi)."""
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    s = _skew(phi)
-    s2 = s @ s
-    small = theta < 1e-6
-    th = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)
-    b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (th - np.sin(th)) / th**3)
-    return np.eye(3) + a * s + b * s2
 
 
 def reprojection_residuals(K: np.ndarray, camera_from_world: np.ndarray, points_world: np.ndarray,
@@ -214,10 +194,10 @@ def bundle_adjust(K, camera_from_world, fixed, points_world, obs_pose, obs_point
         rp = np.zeros((0, 2, 6))
         if len(m_pose):
             rvs = x[: 6 * len(free_v)].reshape(-1, 6)[:, :3]
-            jl = _left_jacobian(rvs)  # (F, 3, 3)
+            jl = left_jacobian_so3(rvs)  # (F, 3, 3)
             fidx = pc_obs[m_pose] // 6
             rx = np.einsum("mij,mj->mi", R[m_pose], X[obs_point[m_pose]])
-            d_rot = -_skew(rx) @ jl[fidx]  # d(pc)/d(rotvec)
+            d_rot = -skew(rx) @ jl[fidx]  # d(pc)/d(rotvec)
             d_pose = np.concatenate([d_rot, np.broadcast_to(np.eye(3), d_rot.shape)], axis=2)  # (m, 3, 6)
             rp = dproj[m_pose] @ d_pose  # (m, 2, 6)
         rq = dproj[m_pt] @ R[m_pt] if len(m_pt) else np.zeros((0, 2, 3))  # d/dX = dproj R

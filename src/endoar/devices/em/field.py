@@ -41,18 +41,6 @@ def dipole_field(r, moment) -> np.ndarray:
     return ((3.0 * mr * inv_r2 * inv_r3)[..., None]) * r - inv_r3[..., None] * moment
 
 
-def _left_jacobian_so3(w: np.ndarray) -> np.ndarray:
-    """Left Jacobian of SO(3): exp(w + dw) ~= exp(J_l(w) dw) exp(w). (..., 3) -> (..., 3, 3)."""
-    theta2 = np.sum(w * w, axis=-1)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / (safe**3))
-    k = skew(w)
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
-
-
 def shortest_arc_rotation(axis) -> np.ndarray:
     """Rotation taking the tracker's +z to `axis` by the shortest arc (the 5-DoF roll convention).
 

@@ -10,10 +10,9 @@ import numpy as np
 from scipy.linalg.lapack import dposv
 
 from endoar.checks import check_shape
-from endoar.devices.em.field import (EMNoise, FieldGenerator, SensorCoils, _left_jacobian_so3,
-                                     shortest_arc_rotation, vecdot)
+from endoar.devices.em.field import EMNoise, FieldGenerator, SensorCoils, shortest_arc_rotation, vecdot
 from endoar.errors import ShapeError
-from endoar.geometry.so3 import exp_so3, exp_so3_one, skew
+from endoar.geometry.so3 import exp_so3, exp_so3_one, left_jacobian_so3, skew
 from endoar.geometry.transforms import make_transform
 
 
@@ -430,7 +429,7 @@ class EMPoseSolver:
         def jac(x):
             t, rot = pose(x)
             _, jt, jw = self._model_jac(t[None], rot[None])
-            jl = _left_jacobian_so3(basis @ x[3:]) @ basis
+            jl = left_jacobian_so3(basis @ x[3:]) @ basis
             jrot = np.einsum("skj,jb->skb", jw[0], jl)
             return (np.concatenate([jt[0], jrot], axis=-1) * wts[..., None]).reshape(self.n_meas, -1)
 
