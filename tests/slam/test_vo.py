@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import cv2
 import numpy as np
@@ -516,3 +517,21 @@ def test_feature_map_search_refinds_points_on_the_way_back(textures, truth):
     first = res.frames[0].world_from_camera
     assert np.linalg.norm(last[:3, 3] - first[:3, 3]) < 0.01 * np.linalg.norm(res.frames[len(truth) - 1]
                                                                             .world_from_camera[:3, 3])
+
+
+@pytest.mark.parametrize("sigma", [4.0, 8.0, 16.0])
+def test_highpass_box_blurs_match_the_gaussian(textures, sigma):
+    """Three box blurs of `box_width_for_sigma` stand for the Gaussian (central limit): the high-passed images
+    agree to about a grey level on a textured frame, at ~1/15 of the cost."""
+    import cv2
+
+    from endoar.slam.frontend import box_width_for_sigma
+
+    w = box_width_for_sigma(sigma)
+    assert w % 2 == 1 and abs(math.sqrt(3 * (w * w - 1) / 12.0) - sigma) < 1.0  # 3 passes of a width-w box
+    rng = np.random.default_rng(0)
+    g = cv2.GaussianBlur((rng.random((128, 160)) * 255).astype(np.uint8), (0, 0), 1.5)
+    g = cv2.add(g, np.linspace(0, 90, 160, dtype=np.float32).astype(np.uint8)[None])  # plus a smooth light ramp
+    reference = cv2.addWeighted(g, 1.0, cv2.GaussianBlur(g, (0, 0), sigma), -1.0, 128.0)
+    diff = np.abs(highpass(g, sigma).astype(int) - reference.astype(int))
+    assert diff.mean() < 1.0 and np.percentile(diff, 99) <= 3

@@ -19,6 +19,7 @@ Every track has an integer id; a track that is triangulated becomes the map poin
 from __future__ import annotations
 
 import logging
+import math
 
 import cv2
 import numpy as np
@@ -50,12 +51,23 @@ def to_gray(image) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def box_width_for_sigma(sigma_px: float, passes: int = 3) -> int:
+    """Odd box width whose `passes`-fold repetition has about the standard deviation `sigma_px` (a box of width w
+    has variance (w^2 - 1) / 12; n passes add up)."""
+    w = int(round(math.sqrt(12.0 * float(sigma_px) ** 2 / passes + 1.0)))
+    return max(1, w + (w % 2 == 0))
+
+
 def highpass(gray: np.ndarray, sigma_px: float) -> np.ndarray:
-    """(H, W) uint8 grey minus its Gaussian blur of `sigma_px`, re-centred at 128 (saturating): structure
-    finer than ~sigma stays, smooth additive light leaves. Cost: ~7 ms at 256 x 256 for sigma 16 (the
-    full-size blur; a blur at half or quarter size and upsampled costs 1.5 / 0.25 ms but let the glare twin's VO
-    drift to ~4 mm where this one stays under 1 mm, so it is not used)."""
-    blur = cv2.GaussianBlur(gray, (0, 0), float(sigma_px))
+    """(H, W) uint8 grey minus its low-pass of `sigma_px`, re-centred at 128 (saturating): structure finer than
+    ~sigma stays, smooth additive light leaves. The low-pass is three full-size box blurs (a Gaussian to within a
+    few percent, central limit; width `box_width_for_sigma`): ~0.3 ms at 256 x 256 for sigma 16 where
+    `cv2.GaussianBlur` takes ~7 ms. (A Gaussian at half or quarter size, upsampled, let the glare twin's VO drift
+    to ~4 mm and is not used.)"""
+    w = box_width_for_sigma(sigma_px)
+    blur = cv2.blur(gray, (w, w))
+    blur = cv2.blur(blur, (w, w))
+    blur = cv2.blur(blur, (w, w))
     return cv2.addWeighted(gray, 1.0, blur, -1.0, 128.0)
 
 
