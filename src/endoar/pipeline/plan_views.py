@@ -101,10 +101,6 @@ class PlanViews:
         self._last_t_s = -np.inf
         self._pending: tuple[np.ndarray, np.ndarray | None] | None = None
 
-    def _inside(self, tip: np.ndarray) -> bool:
-        idx = np.round(self.volume.index_of(tip)).astype(np.int64)
-        return bool(np.all((idx >= 0) & (idx < np.array(self.volume.shape))))
-
     def update(self, world_from_camera, t_s: float, overlay: np.ndarray | None = None, ok: bool = True) -> bool:
         """Offer the displayed pose (4, 4, mm; world = the volume's LPS) at time `t_s`; True when redrawn."""
         if not ok:
@@ -132,7 +128,7 @@ class PlanViews:
         tip, overlay = self._pending
         self._pending = None
         self.n_updates += 1
-        self.n_outside += 0 if self._inside(tip) else 1
+        self.n_outside += 0 if np.isfinite(self.volume.sample(tip[None])[0]) else 1  # NaN outside the grid
         self.last_tip_mm = tip
         self.views = triplanar_views(self.volume, tip, window_hu=self.window_hu, scale=self.scale)
         self.screen = navigation_screen(overlay, self.views, self.screen_height)

@@ -155,8 +155,8 @@ class PoseBuffer:
         """
         if self.tool not in sample.tools:
             return False
-        tp = sample.tools[self.tool]
-        return self.add_pose(sample.t_ns, tp.tracker_from_tool, tp.status, tp.quality)
+        tp = sample.tools[self.tool]  # a ToolPose: already validated (NaN -> MISSING, not rigid -> INVALID)
+        return self._store(int(sample.t_ns), tp.tracker_from_tool, tp.status, tp.quality)
 
     def add_pose(self, t_ns: int, tracker_from_tool, status: ToolStatus = ToolStatus.OK,
                  quality: float = float("nan")) -> bool:
@@ -171,7 +171,9 @@ class PoseBuffer:
         """
         pose = check_shape(tracker_from_tool, "4 4", name="tracker_from_tool", finite=False)
         status = ToolPose(pose, status).status  # the one validation: NaN -> MISSING, not rigid -> INVALID
-        t = int(t_ns)
+        return self._store(int(t_ns), pose, status, quality)
+
+    def _store(self, t: int, pose: np.ndarray, status: ToolStatus, quality: float) -> bool:
         with self._cond:
             if self._n and t <= self._t[(self._head - 1) % self.capacity]:
                 self._n_rejected += 1
