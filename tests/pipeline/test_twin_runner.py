@@ -1,4 +1,5 @@
-"""The live AR pipeline on the twin: anchored annotations, latency compensation, stale tracking, async depth."""
+"""The AR chain on the twin (`twin_runner`, simulated clock): anchored annotations, latency compensation, stale
+tracking, asynchronous depth, the camera it is given."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from endoar.devices.em import SensorCoils
 from endoar.ar.overlay import OverlayLayers
 from endoar.errors import FrameError
 from endoar.geometry.transforms import invert_transform
-from endoar.pipeline.live import LiveTwinPipeline
+from endoar.pipeline.build import twin_runner
+from endoar.pipeline.clock import LatencyModel
 from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.sync import SyncStatus
 
@@ -46,20 +48,21 @@ def _click_pixel(result) -> tuple[float, float]:
 
 def _run(scene, traj, compensate=True, **kw):
     """Run, click after the first depth, return (pipeline, annotation, errors px, click result)."""
-    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", oracle_noise_mm=0.02, tracker_options={"noise": None},
-                            depth_latency_s=0.2, compensate_latency=compensate, draw_structures=False, **kw)
+    runner = twin_runner(scene, traj, depth_path="oracle", oracle_noise_mm=0.02, tracker_options={"noise": None},
+                         depth_latency=LatencyModel.constant(0.2), compensation="true" if compensate else "none",
+                         draw_structures=False, **kw)
     ann, errs, clicked = None, [], None
-    for r in pipe:
+    for r in runner:
         if ann is None:
-            if r.depth_mm is not None and r.pose.ok:
-                ann = pipe.click(*_click_pixel(r))
+            if r.depth_aligned and r.pose.ok:
+                ann = runner.pipeline.place_point(*_click_pixel(r))
                 clicked = r
             continue
         assert r.pose.ok
         p_cam = (invert_transform(r.true_world_from_camera) @ np.r_[ann.points_world[0], 1.0])[:3]
         truth = scene.camera.project(p_cam[None], distort=True)[0]
         errs.append(float(np.linalg.norm(r.projected[0].pixels[0] - truth)))
-    return pipe, ann, np.asarray(errs), clicked
+    return runner.pipeline, ann, np.asarray(errs), clicked
 
 
 def test_feature_annotation_stays_anchored_with_oracle_depth_and_compensation(scene, traj):
@@ -88,20 +91,20 @@ def test_feature_latency_compensation_reduces_drift(scene, traj):
 
 
 def test_feature_async_depth_is_latest_with_its_frame_time(scene, traj):
-    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker_options={"noise": None}, depth_latency_s=0.2,
-                            draw_structures=False, temporal_filter=False, warp=False)
-    results = pipe.run(40)
+    runner = twin_runner(scene, traj, depth_path="oracle", tracker_options={"noise": None},
+                         depth_latency=LatencyModel.constant(0.2), draw_structures=False, temporal_filter=False, warp=False)
+    results = runner.run_frames(40)
     with_depth = [r for r in results if r.depth_mm is not None]
     assert with_depth and with_depth[0].t_ns >= 0.2e9 - 1  # first result ready 200 ms after its frame
     for r in with_depth:
         assert r.depth_age_ms >= 200.0 - 1e-6  # never newer than the inference latency allows
         assert r.depth_age_ms <= 420.0  # and refreshed every inference (one at a time)
     # one inference at a time: about one per 200 ms of frames
-    assert 3 <= len(pipe.depth_log) <= 5
+    assert 3 <= sum(r.new_depth for r in results) <= 5
 
 
 def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
-    tool = LiveTwinPipeline.tool
+    tool = "Scope"
     em = SimulatedEMTracker(traj, tools={tool: EMToolSpec(SensorCoils.six_dof(), scene.endoscope.camera_from_sensor)},
                             latency_s=0.08, noise=None, t0_ns=0)
     samples = []
@@ -110,18 +113,19 @@ def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
         if 0.5 <= meas_s <= 0.8:  # a 300 ms dropout
             s = TrackingSample(s.t_ns, s.frame_number, {tool: ToolPose.missing()}, s.device_time_s)
         samples.append(s)
-    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker=samples, depth_latency_s=0.2,
-                            draw_structures=True, layers=OverlayLayers(hud=False))
+    runner = twin_runner(scene, traj, depth_path="oracle", tracker=samples, depth_latency=LatencyModel.constant(0.2),
+                         compensation="true", draw_structures=True, layers=OverlayLayers(hud=False))
+    pipe = runner.pipeline
     results, ann = [], None
-    for r in pipe:
-        if ann is None and r.depth_mm is not None and r.pose.ok and r.t_ns < 0.45e9:
-            ann = pipe.click(*_click_pixel(r))
+    for r in runner:
+        if ann is None and r.depth_aligned and r.pose.ok and r.t_ns < 0.45e9:
+            ann = pipe.place_point(*_click_pixel(r))
         results.append(r)
     assert ann is not None
     inside = [r for r in results if 0.55e9 <= r.t_ns <= 0.75e9]
     assert inside and all(r.pose.status in (SyncStatus.MISSING, SyncStatus.STALE, SyncStatus.INVALID) for r in inside)
     for r in inside:
-        assert r.projected == []
+        assert r.projected == ()
         assert tuple(r.overlay[r.overlay.shape[0] // 2, 0]) == (230, 20, 20)  # red border
         # where the annotation truly is, the frame is untouched (nothing drawn from the pose)
         p_cam = (invert_transform(r.true_world_from_camera) @ np.r_[ann.points_world[0], 1.0])[:3]
@@ -132,8 +136,7 @@ def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
         h, w = r.image.shape[:2]
         np.testing.assert_array_equal(r.overlay[32:h - 6, 6:w - 6], r.image[32:h - 6, 6:w - 6])
         with pytest.raises(FrameError):
-            pipe._last = r
-            pipe.click(float(u), float(v))
+            pipe.place_point(float(u), float(v), frame=r.frame_number)
     before = [r for r in results if ann is not None and 0.3e9 <= r.t_ns <= 0.45e9 and r.pose.ok]
     assert before and not np.array_equal(before[-1].overlay, before[-1].image)  # drawn while tracking is OK
     after = [r for r in results if r.t_ns >= 0.95e9]
@@ -141,7 +144,7 @@ def test_feature_dropouts_flag_overlay_and_draw_no_anatomy(scene, traj):
     # guidance: never a silent OK without a pose; with one, the exact distance from the true tip
     assert all(r.guidance.level.value == "UNKNOWN" for r in inside)
     for r in after:
-        truth = pipe.guidance.evaluate(r.true_world_from_camera[:3, 3])
+        truth = pipe.guide.monitor.evaluate(r.true_world_from_camera[:3, 3])
         assert r.guidance.nearest == truth.nearest
         assert abs(r.guidance.nearest_mm - truth.nearest_mm) < 0.2  # noise-free tracker, compensated latency
 
@@ -161,9 +164,9 @@ def test_feature_guidance_warns_near_a_critical_structure(scene):
     poses[:, :3, 3] = c + gaps[:, None] * n
     traj = Trajectory(np.arange(len(gaps)) / 10.0, poses)
     monitor = GuidanceMonitor({name: mesh})
-    pipe = LiveTwinPipeline(scene, traj, depth_path="oracle", tracker_options={"noise": None}, depth_latency_s=0.0,
-                            guidance=monitor, draw_structures=False)
-    results = [r for r in pipe if r.pose.ok]
+    runner = twin_runner(scene, traj, depth_path="oracle", tracker_options={"noise": None},
+                         depth_latency=LatencyModel.constant(0.0), guidance=monitor, draw_structures=False)
+    results = [r for r in runner if r.pose.ok]
     levels = {round(float(g), 1): r.guidance.level.value for g, r in zip(gaps[-len(results):], results)}
     assert all(levels[g] == "OK" for g in levels if g > 5.3)
     assert all(levels[g] == "CAUTION" for g in levels if 2.3 < g < 4.7)
@@ -173,7 +176,7 @@ def test_feature_guidance_warns_near_a_critical_structure(scene):
 
 def test_exception_unknown_depth_path(scene, traj):
     with pytest.raises(ValueError, match="depth_path"):
-        LiveTwinPipeline(scene, traj, depth_path="magic")
+        twin_runner(scene, traj, depth_path="magic")
 
 
 def test_feature_pipeline_uses_the_given_camera(scene, traj):
@@ -188,7 +191,7 @@ def test_feature_pipeline_uses_the_given_camera(scene, traj):
     K[1, 1] *= 1.15
     wrong = CameraModel(K=K, dist=cam.dist, image_size=cam.image_size)
     pipe, ann_w, errs_wrong, clicked_w = _run(scene, traj, camera=wrong)
-    assert pipe.camera is wrong and pipe.filter.camera is wrong
+    assert pipe.camera is wrong and pipe.depth.filter.camera is wrong
     u, v = ann_w.pixels_px[0]
     d = ann_w.depth_mm[0]
     p_cam = wrong.backproject(np.array([[u, v]]), np.array([d]), undistort=True)[0]
@@ -202,6 +205,6 @@ def test_exception_camera_of_another_size(scene, traj):
     from endoar.errors import ShapeError
 
     with pytest.raises(ShapeError, match="camera: expected image_size"):
-        LiveTwinPipeline(scene, traj, depth_path="oracle", camera=scene.camera.scaled((64, 64)))
+        twin_runner(scene, traj, depth_path="oracle", camera=scene.camera.scaled((64, 64)))
     with pytest.raises(ShapeError, match="camera: expected a CameraModel"):
-        LiveTwinPipeline(scene, traj, depth_path="oracle", camera=np.eye(3))
+        twin_runner(scene, traj, depth_path="oracle", camera=np.eye(3))

@@ -1,5 +1,5 @@
-"""The real-device AR pipeline on the twin as *recorded* data: a rendered video file read back through
-`VideoCaptureSource`, the simulated EM stream of the same motion, `build_ar_runner` run frame by frame
+"""The real-device AR chain on the twin as *recorded* data: a rendered video file read back through
+`VideoCaptureSource`, the simulated EM stream of the same motion, `device_runner` run frame by frame
 (deterministic) and threaded; annotations stay anchored, dropouts give the stale state."""
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from endoar.devices.em import SensorCoils
 from endoar.devices.video import SimulatedEndoscopeSource, VideoCaptureSource
 from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.transforms import invert_transform
-from endoar.pipeline.ar_runner import ARView, build_ar_runner
+from endoar.pipeline.build import device_runner
+from endoar.pipeline.stages import ARFrame
 from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.runner import Runner
 from endoar.pipeline.sync import SyncStatus
@@ -75,8 +76,8 @@ def em_samples(scene, traj):
 
 
 def _runner(scene, truth, **kw):
-    oracle = kw.pop("estimator", lambda frame: truth[frame.frame_number].depth_mm)
-    return build_ar_runner(camera=scene.camera, sensor_from_camera=scene.endoscope.sensor_from_camera,
+    oracle = kw.pop("estimator", lambda image, k: truth[k].depth_mm)
+    return device_runner(camera=scene.camera, sensor_from_camera=scene.endoscope.sensor_from_camera,
                            world_from_tracker=WORLD_FROM_TRACKER, tool=TOOL, estimator=oracle, **kw)
 
 
@@ -93,7 +94,7 @@ def _true_pixel(scene, traj, point_world, k) -> np.ndarray:
     return scene.camera.project(p_cam[None], distort=True)[0]
 
 
-def _replay(runner, video_path, samples, on_view=None) -> list[ARView]:
+def _replay(runner, video_path, samples, on_view=None) -> list[ARFrame]:
     """Frame by frame: the tracker samples that reached the host before the frame did, then `run_once`.
 
     `on_view(view)` is called after each frame (e.g. to click)."""
@@ -104,8 +105,8 @@ def _replay(runner, video_path, samples, on_view=None) -> list[ARView]:
                 runner.feed(samples[i])
                 i += 1
             out = runner.run_once(frame)
-            assert out.ok, out.errors
-            views.append(out.data["ar"])
+            assert not out.errors, out.errors
+            views.append(out)
             if on_view is not None:
                 on_view(views[-1])
     return views
@@ -117,7 +118,7 @@ def _anchor_errors(scene, traj, runner, video_path, samples):
 
     def click_once(view):
         if not placed and view.ok:
-            placed.append((view.frame_number, runner.place_at(*_click_pixel(view.depth_mm))))
+            placed.append((view.frame_number, runner.pipeline.place_point(*_click_pixel(view.depth_mm))))
 
     views = _replay(runner, video_path, samples, click_once)
     k_click, ann = placed[0]
@@ -132,10 +133,11 @@ def _anchor_errors(scene, traj, runner, video_path, samples):
 def test_smoke_build_is_a_runner(scene, recording):
     runner = _runner(scene, recording[1])
     assert isinstance(runner, Runner)
-    assert [s.name for s in runner.stages] == ["sync:camera", "depth", "warp", "annotations", "overlay"]
-    assert runner.last_view is None and runner.distort == scene.camera.has_distortion
-    r2 = _runner(scene, recording[1], estimator=None, undistort=True)
-    assert [s.name for s in r2.stages] == ["sync:camera", "undistort", "annotations", "overlay"]
+    p = runner.pipeline
+    assert p.depth is not None and p.undistort is None and p.guide is None
+    assert p.latest is None and p.distort == scene.camera.has_distortion
+    r2 = _runner(scene, recording[1], estimator=None, undistort=True).pipeline
+    assert r2.depth is None and r2.undistort is not None
     assert not r2.camera.has_distortion and not r2.distort
     np.testing.assert_array_equal(r2.camera.K, scene.camera.K)
 
@@ -154,8 +156,9 @@ def test_feature_recorded_video_annotation_stays_anchored(scene, traj, recording
     np.testing.assert_allclose(ann.points_world[0], pose0[:3, :3] @ p_cam + pose0[:3, 3], atol=0.05)
     s = runner.summary()
     assert s["frames_processed"] == N_FRAMES and s["not_ok_fraction"] == 0.0 and s["n_annotations"] == 1
-    for stage in ("sync:camera", "depth", "warp", "annotations", "overlay"):
-        assert s["stages"][stage]["errors"] == 0 and s["stages"][stage]["p95_ms"] >= s["stages"][stage]["p50_ms"] > 0
+    assert not s["stage_errors"]
+    for stage in ("sync", "depth", "warp", "annotations", "overlay"):
+        assert s["latency"][stage]["p95_ms"] >= s["latency"][stage]["p50_ms"] > 0
     # without latency compensation the overlay lags the motion by the tracker's 80 ms
     lagging = _runner(scene, truth, latency_s=0.0)
     _, errs_lag = _anchor_errors(scene, traj, lagging, path, em_samples)
@@ -167,15 +170,15 @@ def test_feature_undistorted_chain_stays_anchored(scene, traj, recording, em_sam
     """undistort=True: frames, depth, clicks and overlay in the ideal pinhole image of K."""
     path, truth = recording
 
-    def oracle(frame):  # the true depth map resampled into the undistorted image (0 = no source -> invalid)
-        return scene.camera.undistort_image(truth[frame.frame_number].depth_mm, cv2.INTER_NEAREST)
+    def oracle(image, k):  # the true depth map resampled into the undistorted image (0 = no source -> invalid)
+        return scene.camera.undistort_image(truth[k].depth_mm, cv2.INTER_NEAREST)
 
     runner = _runner(scene, truth, estimator=oracle, latency_s=EM_LATENCY_S, undistort=True)
     placed = []
     views = _replay(runner, path, em_samples,
-                    lambda v: placed or placed.append(runner.place_at(*_click_pixel(v.depth_mm))))
+                    lambda v: placed or placed.append(runner.pipeline.place_point(*_click_pixel(v.depth_mm))))
     ann = placed[0]
-    pinhole = runner.camera
+    pinhole = runner.pipeline.camera
     errs = []
     for v in views[1:]:
         p_cam = (invert_transform(traj.world_from_camera[v.frame_number]) @ np.r_[ann.points_world[0], 1.0])[:3]
@@ -200,10 +203,10 @@ def test_feature_dropout_gives_stale_state_and_refuses_clicks(scene, traj, recor
 
     def act(view):
         if view.frame_number == 3:
-            runner.place_at(*_click_pixel(view.depth_mm), label="wall")
+            runner.pipeline.place_point(*_click_pixel(view.depth_mm), label="wall")
         if not view.ok:
             with pytest.raises(FrameError, match="tracking"):
-                runner.place_at(48.0, 48.0)
+                runner.pipeline.place_point(48.0, 48.0)
             refused.append(view.frame_number)
 
     views = _replay(runner, path, samples, act)
@@ -228,21 +231,22 @@ def test_exception_clicks_before_depth_and_bad_estimators(scene, recording, em_s
     path, truth = recording
     runner = _runner(scene, truth, estimator=None)
     with pytest.raises(FrameError, match="no frame"):
-        runner.place_at(10.0, 10.0)
+        runner.pipeline.place_point(10.0, 10.0)
     views = _replay(runner, path, em_samples[:0])  # no tracking at all
     assert all(v.status is SyncStatus.MISSING and v.projected == () for v in views)
-    bad = _runner(scene, truth, latency_s=EM_LATENCY_S, estimator=lambda frame: np.zeros((10, 10)))
+    bad = _runner(scene, truth, latency_s=EM_LATENCY_S, estimator=lambda image, k: np.zeros((10, 10)))
     with VideoCaptureSource(path, timestamps="file", t0_ns=0, max_frames=1) as video:
         for s in em_samples:
             bad.feed(s)
         out = bad.run_once(next(iter(video)))
-    assert any(e.startswith("depth: ShapeError") for e in out.errors) and out.data["ar"].depth_mm is None
+    assert out.depth_mm is None and bad.pipeline.depth.errors == 1
+    assert "ShapeError" in bad.pipeline.depth.last_error
     with pytest.raises(DataError, match="no depth"):
-        bad.place_at(48.0, 48.0)
+        bad.pipeline.place_point(48.0, 48.0)
     with pytest.raises(TypeError, match="estimator"):
         _runner(scene, truth, estimator=42)
     with pytest.raises(ShapeError, match="camera"):
-        build_ar_runner(camera=np.eye(3), sensor_from_camera=np.eye(4))
+        device_runner(camera=np.eye(3), sensor_from_camera=np.eye(4))
     with pytest.raises(ValueError, match="latency_s"):
         _runner(scene, truth, latency_s=float("nan"))
 
@@ -258,9 +262,9 @@ def test_feature_threaded_run_from_the_video_file(scene, traj, recording):
                            undistort=True)
     store.add(ann)
 
-    def slow_oracle(frame):
+    def slow_oracle(image, k):
         time.sleep(0.06)  # ~3 video frames per depth result: the latest one is warped into newer frames
-        return truth[frame.frame_number].depth_mm
+        return truth[k].depth_mm
 
     outputs = []
     runner = _runner(scene, truth, video=VideoCaptureSource(path, realtime=True),
@@ -270,12 +274,12 @@ def test_feature_threaded_run_from_the_video_file(scene, traj, recording):
     s = runner.summary()
     print(f"threaded: {s['frames_processed']} of {s['frames_in']} frames processed, dropped {s['frames_dropped']}, "
           f"not OK {s['not_ok_fraction']:.2f}; " + ", ".join(f"{k} p50 {v['p50_ms']:.1f} / p95 {v['p95_ms']:.1f} ms"
-                                                              for k, v in s["stages"].items()))
-    assert stats.frames_in == N_FRAMES and 5 <= stats.frames_processed <= N_FRAMES
-    assert stats.frames_processed + stats.frames_dropped == N_FRAMES
-    assert all(v["errors"] == 0 for v in s["stages"].values()) and s["sources"]["video"]["error"] is None
-    assert s["stages"]["depth"]["computed"] >= 2 and s["not_ok_fraction"] < 0.5
-    views = [o.data["ar"] for o in outputs]
+                                                              for k, v in s["latency"].items() if v["n"]))
+    assert stats["frames_in"] == N_FRAMES and 5 <= stats["frames_processed"] <= N_FRAMES
+    assert stats["frames_processed"] + stats["frames_dropped"] == N_FRAMES
+    assert not s["stage_errors"] and s["sources"]["video"]["error"] is None
+    assert s["depth"]["computed"] >= 2 and s["depth"]["errors"] == 0 and s["not_ok_fraction"] < 0.5
+    views = outputs
     warped = [v for v in views if v.depth_aligned and v.depth_t_ns != v.t_ns]
     assert warped  # the latest depth came from an older frame and was warped into this one
     for v in warped:
