@@ -20,7 +20,7 @@ from endoar.ar.annotations import (
     resample_polyline,
 )
 from endoar.errors import DataError, FrameError, ShapeError
-from endoar.geometry.camera import CameraModel
+from endoar.geometry.camera import CameraModel, rescale_pixels
 from endoar.geometry.transforms import invert_transform, make_transform
 from endoar.pipeline.sync import PoseBuffer, SyncedPose
 
@@ -373,3 +373,134 @@ def test_vectorised_occlusion_equals_the_per_point_definition(rng, window):
     got = _occluded(depth, pix, z, 1.0, 0.05, window)
     assert np.array_equal(got, _occluded_reference(depth, pix, z, 1.0, 0.05, window))
     assert 0.1 < got.mean() < 0.9  # both outcomes exercised
+
+
+# ---------------------------------------------------------------------- display size != depth size
+# z = A + B x + C y in the camera frame, mm: along the ray (xn, yn, 1), z = A / (1 - B xn - C yn)
+PLANE_A, PLANE_B, PLANE_C2 = 30.0, 0.4, -0.25
+DIST = (-0.25, 0.06, 0.001, -0.0005, 0.0)
+
+
+def _camera_plane_depth(cam: CameraModel, distorted: bool) -> np.ndarray:
+    rays = cam.pixel_rays(distorted=distorted)
+    return PLANE_A / (1.0 - PLANE_B * rays[..., 0] - PLANE_C2 * rays[..., 1])
+
+
+def _plane_residual(p_cam: np.ndarray) -> np.ndarray:
+    p_cam = np.atleast_2d(p_cam)
+    return p_cam[:, 2] - (PLANE_A + PLANE_B * p_cam[:, 0] + PLANE_C2 * p_cam[:, 1])
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+@pytest.mark.parametrize("display, depth_size", [
+    ((512, 512), (256, 256)),    # the twin at 512, the network at 256
+    ((1280, 720), (320, 180)),   # a device at 720p, 4x
+    ((1280, 720), (288, 162)),   # non-integer ratio 4.44
+    ((500, 375), (256, 192)),    # non-integer ratio 1.95
+    ((1280, 720), (322, 180)),   # aspects 0.6 % apart: x and y rescaled separately
+])
+def test_feature_clicks_map_exactly_from_display_pixels_to_the_depth_map(display, depth_size, distorted, rng):
+    """A click at display pixel p: depth looked up at p mapped into the map, point on the ray of p."""
+    cam = CameraModel.from_fov(100.0 if distorted else 90.0, display, dist=DIST if distorted else (0.0,) * 5)
+    depth_cam = cam.scaled(depth_size)
+    depth = _camera_plane_depth(depth_cam, distorted)  # exact at the depth map's pixel centres
+    assert depth.shape == (depth_size[1], depth_size[0])
+    w, h = display
+    dw, dh = depth_size
+    # (1) clicks whose mapped pixel is a depth-pixel centre: the looked-up depth is exact, so the point is on the plane
+    q = np.c_[rng.integers(0, dw, 40), rng.integers(0, dh, 40)].astype(float)
+    q = np.r_[q, [[0, 0], [dw - 1, dh - 1], [dw // 2, dh // 2]]]
+    for p in rescale_pixels(q, depth_size, display):
+        a = place_annotation(p, depth, cam, np.eye(4), window=0, undistort=distorted)
+        assert abs(_plane_residual(a.points_world)[0]) < 1e-9 * PLANE_A
+        np.testing.assert_allclose(cam.project(a.points_world, distort=distorted)[0], p, rtol=0, atol=1e-6)
+    # (2) any click (integer and sub-pixel, up to the image's outer edge): on the ray of p, at the nearest
+    # depth pixel's value, and on the plane within the depth map's own resolution
+    clicks = np.r_[np.c_[rng.integers(0, w, 60), rng.integers(0, h, 60)].astype(float),
+                   np.c_[rng.uniform(-0.5, w - 0.5, 60), rng.uniform(-0.5, h - 0.5, 60)],
+                   [[-0.5, -0.5], [w - 0.51, h - 0.51], [0.0, h - 1.0]]]
+    for p in clicks:
+        a = place_annotation(p, depth, cam, np.eye(4), window=0, undistort=distorted)
+        np.testing.assert_allclose(cam.project(a.points_world, distort=distorted)[0], p, rtol=0, atol=1e-6)
+        qu, qv = rescale_pixels(p, display, depth_size)
+        iu, iv = int(np.floor(qu + 0.5)), int(np.floor(qv + 0.5))
+        assert a.depth_mm[0] == depth[iv, iu] == a.points_world[0, 2]  # nearest depth pixel, in depth-map pixels
+        u0, v0 = int(np.clip(np.floor(qu), 0, dw - 2)), int(np.clip(np.floor(qv), 0, dh - 2))
+        cell = depth[v0:v0 + 2, u0:u0 + 2]
+        z_plane = PLANE_A / (1.0 - PLANE_B * a.points_world[0, 0] / a.depth_mm[0]
+                             - PLANE_C2 * a.points_world[0, 1] / a.depth_mm[0])  # the plane on the ray of p
+        assert abs(a.depth_mm[0] - z_plane) <= np.ptp(cell) + 1e-9
+    # (3) a drag: every resampled point lies on the plane (window 0 at depth-pixel centres)
+    line = place_polyline(rescale_pixels(q[:6], depth_size, display), depth, cam, np.eye(4), window=0,
+                          undistort=distorted, spacing_mm=0.5)
+    assert np.max(np.abs(_plane_residual(line.points_world))) < 1e-9 * PLANE_A
+    # (4) the default window (median of 5x5 depth-map pixels) stays on the plane within its resolution
+    centre = rescale_pixels(np.array([dw / 2, dh / 2]), depth_size, display)
+    a = place_annotation(centre, depth, cam, np.eye(4), undistort=distorted)
+    assert abs(_plane_residual(a.points_world)[0]) < 0.02 * PLANE_A
+    np.testing.assert_allclose(cam.project(a.points_world, distort=distorted)[0], centre, rtol=0, atol=1e-6)
+
+
+def test_feature_depth_sigma_map_and_depth_at_of_another_size():
+    depth = np.arange(16 * 9, dtype=float).reshape(9, 16) + 10.0
+    # depth_at maps the display pixel (64 x 36 display) into the 16 x 9 map: display (10, 5) -> (2.375, 1.125)
+    assert depth_at(depth, (10.0, 5.0), window=0, image_size=(64, 36))[0] == depth[1, 2]
+    assert depth_at(depth, (10.0, 5.0), window=1, image_size=(16, 9)) == depth_at(depth, (10.0, 5.0), window=1)
+    cam = CameraModel.from_fov(90.0, (64, 36))
+    sigma = np.full((18, 32), 0.5)  # a third size, same aspect
+    a = place_annotation((10.0, 5.0), depth, cam, np.eye(4), depth_sigma_mm=sigma, window=0)
+    assert a.depth_mm[0] == depth[1, 2] and a.axial_mm[0] == pytest.approx(0.5)
+
+
+def test_exception_depth_of_another_aspect():
+    cam = CameraModel.from_fov(90.0, (1280, 720))
+    wrong = np.full((180, 330), 20.0)  # aspect 1.833 vs 1.778 (3 %)
+    with pytest.raises(ShapeError, match="aspect"):
+        place_annotation((640.0, 360.0), wrong, cam, np.eye(4))
+    with pytest.raises(ShapeError, match="aspect"):
+        place_polyline([(600.0, 360.0), (700.0, 360.0)], wrong, cam, np.eye(4))
+    with pytest.raises(ShapeError, match="aspect"):
+        depth_at(wrong, (640.0, 360.0), image_size=cam.image_size)
+    with pytest.raises(ShapeError, match="aspect"):
+        project_annotations([Annotation("a", "point", [[0.0, 0.0, 10.0]])], cam, np.eye(4), wrong)
+    with pytest.raises(ShapeError, match="depth_map"):
+        project_annotations([], cam, np.eye(4), np.ones((180, 320, 1)))
+    # within 1 %: accepted
+    place_annotation((640.0, 360.0), np.full((180, 321), 20.0), cam, np.eye(4))
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_feature_occlusion_with_depth_at_the_network_size(rng, window):
+    """A 4x smaller depth map occludes as its 4x nearest-upsampled copy, away from its depth edges."""
+    from endoar.ar.annotations import _occluded
+
+    cam = CameraModel.from_fov(90.0, (1280, 720))
+    small = np.full((180, 320), 40.0)
+    small[40:120, 50:150] = 8.0  # a wall 8 mm from the lens
+    small[130:170, 200:300] = np.nan  # no depth there: not occluded
+    full = np.repeat(np.repeat(small, 4, axis=0), 4, axis=1)
+    pts_cam = np.c_[rng.uniform(-25, 25, 3000), rng.uniform(-14, 14, 3000), rng.uniform(3, 60, 3000)]
+    pix = cam.project(pts_cam)
+    q = rescale_pixels(pix, cam.image_size, (320, 180))
+    edge = np.zeros_like(small, dtype=bool)
+    for dv in range(-3, 4):
+        for du in range(-3, 4):
+            shifted = np.roll(np.roll(np.nan_to_num(small, nan=-1.0), dv, 0), du, 1)
+            edge |= shifted != np.nan_to_num(small, nan=-1.0)
+    iu = np.clip(np.floor(q[:, 0] + 0.5).astype(int), 0, 319)
+    iv = np.clip(np.floor(q[:, 1] + 0.5).astype(int), 0, 179)
+    keep = ~edge[iv, iu]
+    occlusion = {"tolerance_mm": 1.0, "relative_tolerance": 0.05} if window == 3 else \
+        {"tolerance_mm": 0.25, "relative_tolerance": 0.0}
+    cloud = [Annotation("cloud", "polyline", pts_cam[keep]), Annotation("one", "point", pts_cam[keep][:1])]
+    (got, one) = project_annotations(cloud, cam, np.eye(4), small, occlusion_window=window, **occlusion)
+    (ref, _) = project_annotations(cloud, cam, np.eye(4), full, occlusion_window=window, **occlusion)
+    assert np.array_equal(got.visible, ref.visible)
+    assert one.visible[0] == got.visible[0]
+    inside = np.all((pix[keep] >= -0.5) & (pix[keep] <= [1279.5, 719.5]), axis=1)
+    assert 0.2 < got.visible[inside].mean() < 0.9  # both outcomes exercised
+    np.testing.assert_array_equal(got.pixels, ref.pixels)  # pixels stay in the display image
+    # the private test maps exactly as the public one
+    tol = occlusion["tolerance_mm"], occlusion["relative_tolerance"]
+    assert np.array_equal(_occluded(small, pix, pts_cam[:, 2], *tol, window, image_size=cam.image_size),
+                          _occluded(small, q, pts_cam[:, 2], *tol, window))

@@ -186,7 +186,8 @@ def test_exception_shapes(camera):
     with pytest.raises(ShapeError, match="image"):
         render_overlay(np.zeros((10, 10, 3), np.uint8), camera, None)
     with pytest.raises(ShapeError, match="depth_mm"):
-        render_overlay(np.zeros((257, 257, 3), np.uint8), camera, SyncedPose.fixed(np.eye(4)), depth_mm=np.ones((3, 3)))
+        render_overlay(np.zeros((257, 257, 3), np.uint8), camera, SyncedPose.fixed(np.eye(4)),
+                       depth_mm=np.ones((3, 4)))  # another aspect (another size of the same one is mapped)
     with pytest.raises(ValueError, match="structure_alpha"):
         OverlayLayers(structure_alpha=2.0)
 
@@ -211,3 +212,124 @@ def test_exception_hidden_labelled_annotation_far_outside_view_is_skipped(camera
     out = render_overlay(frame, cam, SyncedPose.fixed(np.eye(4)), annotations=store,
                          layers=OverlayLayers(hidden_annotations=True, hud=False), distort=True)
     assert out.shape == frame.shape and np.array_equal(out, frame)  # nothing on screen to draw
+
+
+# ---------------------------------------------------------------------- display resolution
+from endoar.ar.overlay import DisplayScale  # noqa: E402
+from endoar.geometry.camera import rescale_pixels  # noqa: E402
+
+HUD3 = HudInfo(latency_ms=110.0, fps=30.0, warnings=("scope: DANGER carotid_left 1.2 mm",), level="DANGER")
+#: pixels the 3-line HUD changed on a 128 x 128 frame before the HUD was sized for the display (text only, no strips)
+HUD_PIXELS_128_BEFORE = 2213
+
+
+def _hud_changed(w: int, h: int) -> np.ndarray:
+    cam = CameraModel.from_fov(90.0, (w, h))
+    frame = np.full((h, w, 3), GREY, np.uint8)
+    out = render_overlay(frame, cam, SyncedPose.fixed(np.eye(4)), hud=HUD3, layers=OverlayLayers(annotations=False))
+    return out, np.any(out != frame, axis=2)
+
+
+@pytest.mark.parametrize("size, bar", [((128, 128), HUD_PIXELS_128_BEFORE / 128 ** 2), ((512, 512), 0.12),
+                                       ((1280, 720), 0.12), ((1920, 1080), 0.12)])
+def test_feature_hud_area_fraction_at_display_sizes(size, bar):
+    """The HUD (status, latency, one warning) covers <= 12 % of a 512 x 512 / 720p / 1080p view; at 128 x 128 no
+    more than it did before."""
+    w, h = size
+    out, changed = _hud_changed(w, h)
+    assert changed.mean() <= bar
+    ys, xs = np.nonzero(changed)
+    assert ys.max() < 0.3 * h or h <= 128  # a block at the top left
+    if min(w, h) >= 256:  # legible: strokes wide enough to reach their full colour
+        assert np.any(np.all(out == COLOURS["ok"], axis=2)) and np.any(np.all(out == COLOURS["danger"], axis=2))
+    if min(w, h) >= 512:
+        assert 0.01 < changed.mean()  # and not vanishingly small: the text grows with the display
+
+
+def test_feature_display_scale_grows_with_the_display():
+    sizes = [(96, 96), (128, 128), (256, 256), (512, 512), (720, 1280), (1080, 1920), (2160, 3840)]
+    scales = [DisplayScale.for_image(h, w) for h, w in sizes]
+    for field in ("font_scale", "text_height_px", "line_px", "margin_px", "stroke_px", "mark_scale", "arrow_px"):
+        values = [getattr(s, field) for s in scales]
+        assert values == sorted(values), field
+    assert DisplayScale.for_image(256, 256).font_scale == pytest.approx(0.4, abs=0.002)  # as before at 256 px
+    assert DisplayScale.for_image(128, 128).font_scale == 0.3
+    big = DisplayScale.for_image(1080, 1920)
+    assert big.text_height_px >= 16 and big.font_thickness == 2  # legible on 1920 x 1080
+    assert DisplayScale.for_image(720, 1280) == DisplayScale.for_image(720, 1281)  # the short side decides
+    with pytest.raises(ValueError):
+        DisplayScale.for_image(0, 10)
+    # the stale banner and border at 720p: scaled, and the HUD below the banner
+    cam = CameraModel.from_fov(90.0, (1280, 720))
+    out = render_overlay(np.full((720, 1280, 3), GREY, np.uint8), cam, None, hud=HUD3)
+    ds = DisplayScale.for_image(720, 1280)
+    assert _is(out, (640, 3), COLOURS["stale"]) and _is(out, (ds.border_px - 1, 400), COLOURS["stale"])
+    assert tuple(out[400, ds.border_px + 1]) == (GREY,) * 3
+
+
+def _wall_depth_small() -> np.ndarray:
+    """(180, 320) depth: a wall 8 mm from the lens on the left half, the far wall 40 mm away elsewhere."""
+    d = np.full((180, 320), 40.0)
+    d[:, :160] = 8.0
+    d[150:, 250:] = np.nan  # no depth there
+    return d
+
+
+def test_feature_overlay_at_720p_with_depth_at_the_network_size():
+    """Drawn at 1280 x 720 with a 320 x 180 depth map, exactly as with the same depth at full size."""
+    cam = CameraModel.from_fov(90.0, (1280, 720))
+    frame = np.full((720, 1280, 3), GREY, np.uint8)
+    small = _wall_depth_small()
+    full = np.repeat(np.repeat(small, 4, axis=0), 4, axis=1)
+    behind = _point("behind", [-10.0, 0.0, 20.0])  # left: behind the 8 mm wall
+    front = _point("front", [10.0, 0.0, 20.0])  # right: in front of the 40 mm wall
+    beyond = _point("beyond", [10.0, 5.0, 60.0])  # right: behind the 40 mm wall
+    no_depth = _point("nodepth", [14.0, 7.0, 20.0])  # where the depth is NaN: shown
+    line = Annotation("line", "polyline", [[-12.0, -5.0, 20.0], [-8.0, -5.0, 20.0], [8.0, -5.0, 20.0], [12.0, -5.0, 20.0]])
+    lab = Annotation("lab", "label", [[12.0, -8.0, 25.0]], label="polyp")
+    items = [behind, front, beyond, no_depth, line, lab]
+    path = np.array([[6.0, 3.0, 5.0], [6.0, 3.0, 70.0]])  # rings on the right: hidden beyond 40 mm
+    scene = OverlayScene(path_model=path, ring_spacing_mm=6.0)
+    pose = SyncedPose.fixed(np.eye(4))
+    for exact in (False, True):
+        kw = dict(annotations=items, scene=scene, layers=OverlayLayers(hud=False), exact_depth=exact)
+        out_small = render_overlay(frame, cam, pose, depth_mm=small, **kw)
+        out_full = render_overlay(frame, cam, pose, depth_mm=full, **kw)
+        np.testing.assert_array_equal(out_small, out_full)
+    # the rings sample the nearest depth pixel: a depth map random per depth pixel (near / far) hides the same ring
+    # parts as its 4x upsampled copy only when each display pixel maps onto the right depth pixel
+    speckle = np.where(np.random.default_rng(3).random((180, 320)) < 0.5, 8.0, 80.0)
+    kw = dict(scene=OverlayScene(path_model=path, ring_spacing_mm=3.0), layers=OverlayLayers(hud=False))
+    rings_small = render_overlay(frame, cam, pose, depth_mm=speckle, **kw)
+    np.testing.assert_array_equal(rings_small, render_overlay(
+        frame, cam, pose, depth_mm=np.repeat(np.repeat(speckle, 4, axis=0), 4, axis=1), **kw))
+    assert 0 < np.any(rings_small != GREY, axis=2).sum() < np.any(render_overlay(frame, cam, pose, **kw) != GREY,
+                                                                   axis=2).sum()  # partly hidden
+    col = COLOURS["annotation"]
+    assert not _is(out_small, cam.project([[-10.0, 0.0, 20.0]])[0], col)  # behind the wall: hollow, faint
+    assert np.any(out_small[340:380, 300:340] != GREY)  # ... but its outline is drawn
+    for p in ([10.0, 0.0, 20.0], [14.0, 7.0, 20.0]):
+        assert _is(out_small, cam.project([p])[0], col)
+    assert not _is(out_small, cam.project([[10.0, 5.0, 60.0]])[0], col)
+    # without depth every point shows; the rings beyond the far wall are drawn only then
+    no = render_overlay(frame, cam, pose, annotations=items, scene=scene, layers=OverlayLayers(hud=False))
+    assert _is(no, cam.project([[-10.0, 0.0, 20.0]])[0], col) and _is(no, cam.project([[10.0, 5.0, 60.0]])[0], col)
+    u, v = cam.project([[6.0, 3.0, 66.0]])[0]
+    assert np.sum(no[int(v) - 40:int(v) + 40, int(u) - 40:int(u) + 40] != out_small[int(v) - 40:int(v) + 40,
+                                                                                     int(u) - 40:int(u) + 40]) > 0
+    # markers are sized for the display: the 2 px floor of a 256 px view is 2 x mark_scale here
+    ds = DisplayScale.for_image(720, 1280)
+    far = render_overlay(frame, cam, pose, annotations=[_point("far", [0.0, 0.0, 2000.0])], layers=OverlayLayers(hud=False))
+    r = np.sqrt(np.any(far != GREY, axis=2).sum() / np.pi)
+    assert r == pytest.approx(2.0 * ds.mark_scale + 0.5, abs=1.0)
+
+
+def test_exception_depth_of_another_aspect_refused():
+    cam = CameraModel.from_fov(90.0, (1280, 720))
+    frame = np.full((720, 1280, 3), GREY, np.uint8)
+    with pytest.raises(ShapeError, match="aspect"):
+        render_overlay(frame, cam, SyncedPose.fixed(np.eye(4)), depth_mm=np.ones((180, 330)))
+    with pytest.raises(ShapeError, match="depth_mm"):
+        render_overlay(frame, cam, SyncedPose.fixed(np.eye(4)), depth_mm=np.ones((180, 320, 1)))
+    q = rescale_pixels([[639.5, 359.5]], (1280, 720), (320, 180))
+    np.testing.assert_allclose(q, [[159.5, 89.5]])  # the image centre maps onto the map's centre

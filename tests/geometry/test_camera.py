@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from endoar.errors import DataError, ShapeError
-from endoar.geometry.camera import CameraModel
+from endoar.geometry.camera import CameraModel, rescale_pixels
 from endoar.geometry.transforms import make_transform, transform_points
 
 # A wide-angle endoscope: 100 deg horizontal fov at 256x256, strong barrel distortion.
@@ -204,6 +204,43 @@ def test_feature_from_fov_and_scaled():
         np.testing.assert_allclose(big.project(pts), (base.project(pts) + 0.5) * 2 - 0.5, atol=1e-9)
         np.testing.assert_allclose(big.fov_deg, base.fov_deg, atol=1e-9)
         assert big.scaled(base.image_size) == base
+
+
+@pytest.mark.parametrize("distort", [False, True])
+@pytest.mark.parametrize(
+    "cam, size",
+    [(ENDO, (512, 512)), (ENDO, (128, 128)), (ENDO, (200, 200)), (LAPARO, (320, 180)), (LAPARO, (1280, 720)),
+     (LAPARO, (333, 187))],  # 2x, 1/2x, 0.78x (non-integer), 1/6x, 2/3x, and an anisotropic one
+)
+def test_feature_rescale_pixels_relates_camera_and_scaled_camera(cam, size, distort, rng):
+    """Projecting with `camera` then `rescale_pixels` == projecting with `camera.scaled(size)` (one convention)."""
+    pts = rng.uniform([-8, -5, 10], [8, 5, 60], size=(200, 3))
+    small = cam.scaled(size)
+    uv = cam.project(pts, distort=distort)
+    ok = np.all(np.abs(uv) < 4 * max(cam.image_size), axis=1)  # beside the lens the polynomial throws points far out
+    got = rescale_pixels(uv[ok], cam.image_size, size)
+    np.testing.assert_allclose(got, small.project(pts[ok], distort=distort), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rescale_pixels(got, size, cam.image_size), uv[ok], rtol=0, atol=1e-9)  # round trip
+    # the back-projection agrees too: the ray of a pixel is the ray of its rescaled pixel
+    back = cam.backproject(uv[ok], pts[ok, 2], undistort=distort)  # NaN beyond the fold of LAPARO's k3
+    assert np.isfinite(back).all(axis=1).mean() > 0.8
+    np.testing.assert_allclose(small.backproject(got, pts[ok, 2], undistort=distort), back, atol=1e-7)
+    # pixel edges map onto pixel edges, centres of a 2x image onto the corners between centres
+    w, h = cam.image_size
+    edges = rescale_pixels([[-0.5, -0.5], [w - 0.5, h - 0.5]], cam.image_size, size)
+    np.testing.assert_allclose(edges, [[-0.5, -0.5], [size[0] - 0.5, size[1] - 0.5]], atol=1e-12)
+
+
+def test_cardinality_and_exception_rescale_pixels():
+    uv = np.zeros((2, 3, 4, 2))
+    assert rescale_pixels(uv, (10, 10), (20, 20)).shape == (2, 3, 4, 2)
+    assert rescale_pixels([3.0, 4.0], (10, 10), (20, 20)).tolist() == [6.5, 8.5]  # (u + 0.5) 2 - 0.5
+    assert np.isnan(rescale_pixels([np.nan, 1.0], (10, 10), (20, 20))[0])
+    with pytest.raises(ShapeError, match="pixels"):
+        rescale_pixels(np.zeros((4, 3)), (10, 10), (20, 20))
+    for bad in [(0, 10), (10,), "ab", (10, -1), None]:
+        with pytest.raises(ValueError, match="size"):
+            rescale_pixels([1.0, 1.0], bad, (20, 20))
 
 
 def test_feature_undistort_image():

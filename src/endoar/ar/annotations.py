@@ -25,6 +25,13 @@ Uncertainty of each point, two numbers, mm:
 
 Pixels and depth maps are in the image the depth was predicted on: the undistorted image in our
 pipeline (as in the thesis), so `undistort=False` by default; pass `undistort=True` for raw pixels.
+
+Display vs depth resolution: the camera is the DISPLAY camera (the video's size, where clicks and
+drawing happen); the depth map may be at the network's size, of the same aspect within 1 % (else
+ShapeError). A display pixel p is mapped into the map with `geometry.camera.rescale_pixels`
+(pixel-centre convention, the mapping of `CameraModel.scaled`), the depth is looked up there (nearest
+pixel / window, in depth-map pixels), and the point is back-projected through the display camera at
+p itself, so it lies on the ray of the pixel clicked. A map of the camera's own size is used as it is.
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ import numpy as np
 
 from endoar.checks import check_shape
 from endoar.errors import DataError, FrameError, ShapeError
-from endoar.geometry.camera import CameraModel
+from endoar.geometry.camera import CameraModel, rescale_pixels
 from endoar.geometry.transforms import check_transform, invert_transform
 from endoar.streams.records import now_ns
 from endoar.streams.synced import SyncedPose
@@ -198,23 +205,59 @@ class Annotation:
 
 
 # ---------------------------------------------------------------------- depth lookup
-def depth_at(depth_mm, pixel, window: int = 2) -> tuple[float, float, int]:
+#: largest relative difference of aspect (w / h) between a depth map and the image it belongs to
+MAX_ASPECT_MISMATCH = 0.01
+
+
+def _map_size(map_shape, image_size, name: str) -> tuple[int, int] | None:
+    """(w, h) of a (h, w) map that differs in size from `image_size` (w, h) at the same aspect; None if equal.
+
+    Raises:
+        ShapeError: the aspects differ by more than `MAX_ASPECT_MISMATCH`.
+    """
+    mh, mw = int(map_shape[0]), int(map_shape[1])
+    w, h = int(image_size[0]), int(image_size[1])
+    if w <= 0 or h <= 0:
+        raise ValueError(f"image_size: expected (width, height) > 0, got {tuple(image_size)}")
+    if (mw, mh) == (w, h):
+        return None
+    if mh <= 0 or mw <= 0 or abs((mw / mh) / (w / h) - 1.0) > MAX_ASPECT_MISMATCH:
+        raise ShapeError(
+            f"{name}: a ({mh}, {mw}) map (aspect {mw / max(mh, 1):.4f}) for an image of size (w, h) = ({w}, {h}) "
+            f"(aspect {w / h:.4f}): expected shape ({h}, {w}) or the same aspect within "
+            f"{100 * MAX_ASPECT_MISMATCH:.0f} %")
+    return mw, mh
+
+
+def depth_at(depth_mm, pixel, window: int = 2, *, image_size=None) -> tuple[float, float, int]:
     """Robust depth at a pixel: the median of the valid depths in a (2 window + 1)^2 neighbourhood.
 
     Args:
         depth_mm: (h, w) z-depth map, mm, NaN / <= 0 invalid.
-        pixel: (2,) (u, v), px; the window is centred on the nearest pixel centre.
-        window: half size of the window, px (0: the pixel alone).
+        pixel: (2,) (u, v), px, in the image of `image_size`; the window is centred on the nearest
+            pixel centre of the map.
+        window: half size of the window, in pixels of the depth map (0: the pixel alone).
+        image_size: (width, height) of the image `pixel` is in (the display), px; default the map's
+            own size. Another size of the same aspect (within 1 %) maps the pixel into the map with
+            `rescale_pixels`.
 
     Returns:
         (depth_mm, sigma_mm, n_valid): the median, the robust spread 1.4826 MAD (NaN with < 3 valid
         values) and the number of valid values; depth NaN when none is valid or the pixel is outside.
+
+    Raises:
+        ShapeError: not a (h, w) map, a bad pixel, or a map whose aspect differs from `image_size`'s.
     """
     d = np.asarray(depth_mm)
     if d.ndim != 2:
         raise ShapeError(f"depth_mm: expected a (h, w) map, got shape {d.shape}")
-    u, v = check_shape(pixel, "2", name="pixel")
+    px = check_shape(pixel, "2", name="pixel")
     h, w = d.shape
+    if image_size is not None:
+        size = _map_size(d.shape, image_size, "depth_mm")
+        if size is not None:
+            px = rescale_pixels(px, image_size, size)
+    u, v = px
     iu, iv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
     if not (0 <= iu < w and 0 <= iv < h):
         return float("nan"), float("nan"), 0
@@ -239,20 +282,23 @@ def _pose_matrix(world_from_camera, name: str = "world_from_camera") -> np.ndarr
     return check_transform(world_from_camera, name)
 
 
-def _sigma_at(depth_sigma_mm, pixel, window_sigma: float) -> float:
+def _sigma_at(depth_sigma_mm, pixel, window_sigma: float, image_size=None) -> float:
     if depth_sigma_mm is None:
         return window_sigma if np.isfinite(window_sigma) else 0.0
     s = np.asarray(depth_sigma_mm, dtype=np.float64)
     if s.ndim == 0:
         return float(s)
-    val, _, _ = depth_at(s, pixel, window=0)
+    val, _, _ = depth_at(s, pixel, window=0, image_size=image_size)
     return val if np.isfinite(val) else (window_sigma if np.isfinite(window_sigma) else 0.0)
 
 
 def _place(pixel, depth_map, camera: CameraModel, world_from_camera: np.ndarray, window: int, depth_sigma_mm,
            pixel_error_px: float, pose_sigma_mm: float, undistort: bool):
-    """(p_world (3,), depth, (lateral, axial)) or None where the pixel has no valid depth."""
-    d, spread, _n = depth_at(depth_map, pixel, window)
+    """(p_world (3,), depth, (lateral, axial)) or None where the pixel has no valid depth.
+
+    `pixel` is in the display image (`camera`); the depth map may be at another size of the same aspect:
+    looked up at the mapped pixel, back-projected through `camera` at `pixel` (on the clicked ray)."""
+    d, spread, _n = depth_at(depth_map, pixel, window, image_size=camera.image_size)
     if not np.isfinite(d):
         return None
     p_cam = camera.backproject(np.asarray(pixel, dtype=np.float64)[None], np.array([d]), undistort=undistort)[0]
@@ -261,7 +307,7 @@ def _place(pixel, depth_map, camera: CameraModel, world_from_camera: np.ndarray,
     p_world = world_from_camera[:3, :3] @ p_cam + world_from_camera[:3, 3]
     f = 0.5 * (camera.fx + camera.fy)
     lateral = float(np.hypot(pixel_error_px * d / f, pose_sigma_mm))  # eq. 2.24 in quadrature with the pose
-    axial = float(np.hypot(_sigma_at(depth_sigma_mm, pixel, spread), pose_sigma_mm))
+    axial = float(np.hypot(_sigma_at(depth_sigma_mm, pixel, spread, camera.image_size), pose_sigma_mm))
     return p_world, d, (lateral, axial)
 
 
@@ -272,14 +318,16 @@ def place_annotation(pixel, depth_mm, camera: CameraModel, world_from_camera, *,
     """Anchor a point (or a label) at a clicked pixel's predicted depth (eqs. 4.2-4.3).
 
     Args:
-        pixel: (2,) (u, v) clicked pixel, px.
-        depth_mm: (h, w) z-depth map of the frame, mm, NaN invalid.
-        camera: the camera of the image (its K; distortion only used with `undistort`).
+        pixel: (2,) (u, v) clicked pixel, px, in the image of `camera` (the display).
+        depth_mm: (h, w) z-depth map of the frame, mm, NaN invalid: of the camera's size, or of another
+            size with the same aspect within 1 % (the network's; the pixel is mapped into it, module doc).
+        camera: the camera of the displayed image (its K; distortion only used with `undistort`).
         world_from_camera: (4, 4) float64, mm, or a SyncedPose (refused unless OK).
         kind: "point" or "label".
         label: text.
-        window: depth window half size, px (`depth_at`).
-        depth_sigma_mm: depth 1-sigma, mm: a number or a (h, w) map; default the window's spread.
+        window: depth window half size, in depth-map pixels (`depth_at`).
+        depth_sigma_mm: depth 1-sigma, mm: a number or a (h, w) map (any size of the same aspect);
+            default the window's spread.
         pixel_error_px: click / pixel localisation error, px (lateral uncertainty, eq. 2.24).
         pose_sigma_mm: camera pose position error, mm (tracker RMS, hand-eye), added in quadrature.
         t_ns: the frame's time (default now; a SyncedPose gives its own).
@@ -291,7 +339,7 @@ def place_annotation(pixel, depth_mm, camera: CameraModel, world_from_camera, *,
 
     Raises:
         DataError: no valid depth around the pixel. FrameError: a stale / invalid pose.
-        ShapeError: bad shapes.
+        ShapeError: bad shapes, or a depth map whose aspect differs from the camera's.
     """
     if AnnotationKind(kind) is AnnotationKind.POLYLINE:
         raise ValueError("kind: use place_polyline for a polyline")
@@ -343,9 +391,10 @@ def place_polyline(pixels, depth_mm, camera: CameraModel, world_from_camera, *, 
     """A polyline from the pixels of a drag, each placed at its depth, resampled in 3D.
 
     Args:
-        pixels: (N, 2) drag samples, px.
-        depth_mm: one (h, w) depth map, mm, or a sequence of N maps (one per sample's frame).
-        camera: CameraModel.
+        pixels: (N, 2) drag samples, px, in the image of `camera` (the display).
+        depth_mm: one (h, w) depth map, mm, or a sequence of N maps (one per sample's frame); each of
+            the camera's size or of another size with the same aspect (as `place_annotation`).
+        camera: CameraModel of the displayed image.
         world_from_camera: (4, 4), (N, 4, 4) (one per sample) float64 mm, a SyncedPose or a
             sequence of N SyncedPoses (each must be OK).
         spacing_mm: arc-length spacing of the result along the 3D curve, mm.
@@ -526,14 +575,20 @@ class ProjectedAnnotation(NamedTuple):
 
 
 def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: float, rel: float,
-              window: int = 3) -> np.ndarray:
+              window: int = 3, image_size=None) -> np.ndarray:
     """True where the point lies behind the surface around its pixel (vectorised over the points).
 
     window 3: the surface is the 3x3 max of the finite depths (lenient: for network depth, whose edges are soft);
     window 1: the depth bilinearly interpolated at the point's sub-pixel position (for exact depth; where a
-    neighbour is invalid, the max of the finite ones). No finite depth around the pixel: not occluded."""
+    neighbour is invalid, the max of the finite ones). No finite depth around the pixel: not occluded.
+    `pixels` are in an image of `image_size` (w, h) (default the map's size), mapped into the map with
+    `rescale_pixels` when it differs (same aspect, checked); the windows are in depth-map pixels."""
     h, w = depth_map.shape
     pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    if image_size is not None:
+        size = _map_size(depth_map.shape, image_size, "depth_map")
+        if size is not None:
+            pixels = rescale_pixels(pixels, image_size, size)
     z = np.asarray(z, dtype=np.float64).reshape(-1)
     out = np.zeros(len(z), dtype=bool)
     u, v = pixels[:, 0], pixels[:, 1]
@@ -543,14 +598,17 @@ def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: 
     ok &= (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
     if not ok.any():
         return out
-    valid = np.isfinite(depth_map) & (depth_map > 0)
-    dm = np.where(valid, depth_map, -np.inf)  # invalid depths never win a max
+    def dm(rows, cols):  # the depths at (rows, cols), invalid ones -inf: they never win a max
+        vals = depth_map[rows, cols]
+        with np.errstate(invalid="ignore"):
+            return np.where(np.isfinite(vals) & (vals > 0), vals, -np.inf)
+
     idx = np.flatnonzero(ok)
     if window == 1:
         uu, vv = u[idx], v[idx]
         u0 = np.clip(np.floor(uu), 0, w - 2).astype(np.int64)
         v0 = np.clip(np.floor(vv), 0, h - 2).astype(np.int64)
-        quad = np.stack([dm[v0, u0], dm[v0, u0 + 1], dm[v0 + 1, u0], dm[v0 + 1, u0 + 1]], axis=1)  # (n, 4)
+        quad = np.stack([dm(v0, u0), dm(v0, u0 + 1), dm(v0 + 1, u0), dm(v0 + 1, u0 + 1)], axis=1)  # (n, 4)
         fu, fv = np.clip(uu - u0, 0, 1), np.clip(vv - v0, 0, 1)
         wts = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], axis=1)
         full = np.all(np.isfinite(quad), axis=1)
@@ -558,7 +616,7 @@ def _occluded(depth_map: np.ndarray, pixels: np.ndarray, z: np.ndarray, tol_mm: 
         surface = np.where(full, bilinear, quad.max(axis=1))
     else:
         offsets = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
-        neigh = [dm[np.clip(iv[idx] + dv, 0, h - 1), np.clip(iu[idx] + du, 0, w - 1)]
+        neigh = [dm(np.clip(iv[idx] + dv, 0, h - 1), np.clip(iu[idx] + du, 0, w - 1))
                  for dv, du in offsets]  # clipping repeats an edge pixel: the max is unchanged
         surface = np.max(np.stack(neigh, axis=1), axis=1)
     has = np.isfinite(surface)
@@ -576,7 +634,9 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
         camera: CameraModel of the view.
         world_from_camera: (4, 4) float64 mm, or a SyncedPose (its matrix is used whatever the status:
             deciding whether to draw from a stale pose is the overlay's job).
-        depth_map: (h, w) z-depth of the view, mm (NaN invalid) for the occlusion test; None: no test.
+        depth_map: (h, w) z-depth of the view, mm (NaN invalid) for the occlusion test; None: no test. Of the
+            camera's size, or of another size with the same aspect within 1 % (the network's): each point's
+            pixel is mapped into it (`rescale_pixels`), the windows are in depth-map pixels.
         tolerance_mm: a point counts as occluded when its z exceeds the surface depth around its
             pixel by more than tolerance_mm + relative_tolerance * depth.
         relative_tolerance: see tolerance_mm (depth maps err in proportion to depth).
@@ -584,7 +644,10 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
         occlusion_window: 3 = 3x3 max of the depth (network depth); 1 = bilinear depth at the point (exact depth).
 
     Returns:
-        One ProjectedAnnotation per annotation, in store order.
+        One ProjectedAnnotation per annotation, in store order (pixels in the camera's image).
+
+    Raises:
+        FrameError: a NaN pose. ShapeError: a depth map that is not (h, w) or of another aspect.
     """
     items: Sequence[Annotation] = annotations.list() if isinstance(annotations, AnnotationStore) else list(annotations)
     if isinstance(world_from_camera, SyncedPose):
@@ -597,8 +660,10 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
     dmap = None
     if depth_map is not None:
         dmap = np.asarray(depth_map, dtype=np.float64)
-        if dmap.shape != (camera.height, camera.width):
-            raise ShapeError(f"depth_map: expected shape ({camera.height}, {camera.width}), got {dmap.shape}")
+        if dmap.ndim != 2:
+            raise ShapeError(f"depth_map: expected shape ({camera.height}, {camera.width}) or another (h, w) of "
+                             f"the same aspect, got {dmap.shape}")
+        _map_size(dmap.shape, camera.image_size, "depth_map")  # refuse another aspect even with nothing in view
     w, h = camera.image_size
     out = []
     for a in items:
@@ -609,6 +674,7 @@ def project_annotations(annotations, camera: CameraModel, world_from_camera, dep
         inside &= (pix[:, 0] >= -0.5) & (pix[:, 0] <= w - 0.5) & (pix[:, 1] >= -0.5) & (pix[:, 1] <= h - 0.5)
         visible = inside.copy()
         if dmap is not None and np.any(inside):
-            visible[inside] &= ~_occluded(dmap, pix[inside], z[inside], tolerance_mm, relative_tolerance, occlusion_window)
+            visible[inside] &= ~_occluded(dmap, pix[inside], z[inside], tolerance_mm, relative_tolerance,
+                                          occlusion_window, image_size=camera.image_size)
         out.append(ProjectedAnnotation(a.id, pix, visible, np.linalg.norm(p_cam, axis=1)))
     return out

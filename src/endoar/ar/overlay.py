@@ -17,7 +17,13 @@ scene's meshes and path are in the model frame, registered by `world_from_model`
   outline, stronger fill, label with its distance; an arrow at the border when it is out of view).
 - Planned path: rings of `ring_radius_mm` perpendicular to the path every `ring_spacing_mm`,
   projected; ring parts behind the predicted surface are not drawn.
-- HUD: tracking status, pose age, latency, warnings.
+- HUD: tracking status, pose age, latency, warnings, on translucent dark strips at the top left.
+
+Display resolution: the image and `camera` are at the display's size (the twin renders >= 512 x 512,
+a device 1280 x 720 or 1920 x 1080); text, the HUD, line widths, marker radius bounds and arrows are
+sized from it by one helper, `DisplayScale.for_image(h, w)`. The depth map may be at the network's
+(smaller) size of the same aspect (within 1 %): annotation and ring occlusion look depth up at the
+display pixel mapped into it (`geometry.camera.rescale_pixels`, as `ar.annotations`).
 
 Tracking not OK (STALE / INVALID / MISSING, or no pose): a red border and a banner
 "TRACKING <STATUS>", and nothing drawn from the pose (no anatomy, no annotations) - never a
@@ -34,10 +40,10 @@ import cv2
 import numpy as np
 import trimesh
 
-from endoar.ar.annotations import Annotation, AnnotationKind, AnnotationStore, project_annotations
+from endoar.ar.annotations import Annotation, AnnotationKind, AnnotationStore, _map_size, project_annotations
 from endoar.checks import check_shape
 from endoar.errors import ShapeError
-from endoar.geometry.camera import CameraModel
+from endoar.geometry.camera import CameraModel, rescale_pixels
 from endoar.geometry.transforms import check_transform, invert_transform
 from endoar.streams.synced import SyncedPose
 
@@ -45,6 +51,7 @@ __all__ = [
     "OverlayLayers",
     "OverlayScene",
     "HudInfo",
+    "DisplayScale",
     "COLOURS",
     "render_overlay",
     "structure_mask",
@@ -55,6 +62,7 @@ logger = logging.getLogger(__name__)
 
 _SHIFT = 4
 _SCALE = 1 << _SHIFT
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 #: RGB colours by structure name prefix, plus the overlay's own elements.
 COLOURS: dict[str, tuple[int, int, int]] = {
@@ -207,6 +215,87 @@ class HudInfo:
     level: str = "OK"
 
 
+@dataclass(frozen=True)
+class DisplayScale:
+    """Sizes of the overlay's text and marks for one display size, px (the one place they are chosen).
+
+    With s = min(h, w) the short side: text grows sub-linearly, font = max(0.3, 0.8 (s / 1080)^0.48)
+    (Hershey simplex: 0.8 and 2 px strokes on 1920 x 1080, lines 22 px high; 0.66 on 1280 x 720;
+    0.56 on 512 x 512; 0.4 at 256 px and 0.3 at <= 160 px as before), so a small view keeps
+    readable text and a large one a compact HUD (status, latency and one warning cover ~6 % of a
+    512 x 512 image, ~2.5 % of 1280 x 720, ~1.7 % of 1920 x 1080). Marks grow linearly with s:
+    `mark_scale = max(1, s / 256)` multiplies the bounds tuned at 256 px (marker radius [2, 30] px,
+    ring width <= 4 px, polyline width <= 6 px); outlines are s / 360 px, thin lines s / 720 px (>= 1).
+
+    Attributes:
+        font_scale: cv2.FONT_HERSHEY_SIMPLEX scale.
+        font_thickness: stroke of the text, px (also the offset of its dark halo).
+        text_height_px: height above the baseline of a line of text, px.
+        baseline_px: depth below the baseline, px.
+        line_px: pitch of the HUD's lines, px.
+        margin_px: inset of the HUD and of clamped labels from the image border, px.
+        pad_px: padding around the HUD's text, px.
+        gap_px: gap between a marker and its label, px.
+        stroke_px: structure outlines, off-screen arrow, px.
+        thin_px: marker outlines, hidden (occluded) lines, px.
+        mark_scale: factor (>= 1) on the marker-radius and line-width bounds tuned at 256 px.
+        arrow_px: length of the off-screen target arrow, px.
+        border_px: width of the stale state's red border, px.
+        hud_alpha: darkening of the HUD's strips behind the text (0: none); 0.5 from 360 px, none below
+            (on a thumbnail the strips would cover more of the view than the text: the halo is enough).
+    """
+
+    font_scale: float
+    font_thickness: int
+    text_height_px: int
+    baseline_px: int
+    line_px: int
+    margin_px: int
+    pad_px: int
+    gap_px: int
+    stroke_px: int
+    thin_px: int
+    mark_scale: float
+    arrow_px: int
+    border_px: int
+    hud_alpha: float = 0.5
+
+    @classmethod
+    def for_image(cls, h: int, w: int) -> "DisplayScale":
+        """Sizes for an (h, w) display image.
+
+        >>> DisplayScale.for_image(1080, 1920).font_scale
+        0.8
+        """
+        h, w = int(h), int(w)
+        if h <= 0 or w <= 0:
+            raise ValueError(f"h, w: expected a positive image size, got ({h}, {w})")
+        s = float(min(h, w))
+        fs = round(max(0.3, 0.8 * (s / 1080.0) ** 0.48), 3)
+        thickness = 2 if fs >= 0.75 else 1
+        (_, th), base = cv2.getTextSize("Ag", _FONT, fs, thickness)
+        return cls(
+            font_scale=fs,
+            font_thickness=thickness,
+            text_height_px=int(th),
+            baseline_px=int(base),
+            line_px=int(th + base + max(2, round(0.3 * th))),
+            margin_px=int(max(3, round(10 * fs))),
+            pad_px=int(max(2, round(6 * fs))),
+            gap_px=int(max(3, round(8 * fs))),
+            stroke_px=int(max(1, round(s / 360.0))),
+            thin_px=int(max(1, round(s / 720.0))),
+            mark_scale=max(1.0, s / 256.0),
+            arrow_px=int(max(12, round(s / 16.0))),
+            border_px=int(max(4, round(s / 64.0))),
+            hud_alpha=0.5 if s >= 360 else 0.0,
+        )
+
+    def text_width(self, text: str) -> int:
+        """Width of `text` drawn by `_text` (halo included), px."""
+        return int(cv2.getTextSize(text, _FONT, self.font_scale, self.font_thickness)[0][0] + 2 * self.font_thickness)
+
+
 # ---------------------------------------------------------------------- projection helpers
 def _to_camera(points: np.ndarray, camera_from_x: np.ndarray) -> np.ndarray:
     return points @ camera_from_x[:3, :3].T + camera_from_x[:3, 3]
@@ -291,22 +380,21 @@ def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int) -> None:
         cv2.drawContours(img, contours, -1, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
 
 
-def _text(img: np.ndarray, text: str, org, colour=(255, 255, 255), scale: float = 0.4, thickness: int = 1) -> None:
+def _text(img: np.ndarray, text: str, org, colour, ds: DisplayScale) -> None:
     x, y = int(org[0]), int(org[1])
-    # a dark halo from the same stroke shifted by 1 px (a thicker stroke would also advance each glyph further:
-    # OpenCV's Hershey spacing grows with the thickness, and the halo would drift off the text)
-    for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness, cv2.LINE_AA)
-    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, tuple(int(c) for c in colour), thickness,
-                cv2.LINE_AA)
+    # a dark halo from the same stroke shifted by the stroke width (a thicker stroke would also advance each glyph
+    # further: OpenCV's Hershey spacing grows with the thickness, and the halo would drift off the text)
+    o, fs, t = ds.font_thickness, ds.font_scale, ds.font_thickness
+    for dx, dy in ((-o, 0), (o, 0), (0, -o), (0, o)):
+        cv2.putText(img, text, (x + dx, y + dy), _FONT, fs, (0, 0, 0), t, cv2.LINE_AA)
+    cv2.putText(img, text, (x, y), _FONT, fs, tuple(int(c) for c in colour), t, cv2.LINE_AA)
 
 
-def _font_scale(img: np.ndarray) -> float:
-    return float(np.clip(img.shape[1] / 640.0, 0.3, 1.0))
-
-
-def _sample_depth(depth: np.ndarray, pix: np.ndarray) -> np.ndarray:
+def _sample_depth(depth: np.ndarray, pix: np.ndarray, image_size=None) -> np.ndarray:
+    """Nearest depth at display pixels `pix` (N, 2), mapped into `depth` when it is of another size."""
     h, w = depth.shape
+    if image_size is not None and (w, h) != tuple(image_size):
+        pix = rescale_pixels(pix, image_size, (w, h))
     iu = np.floor(pix[:, 0] + 0.5)
     iv = np.floor(pix[:, 1] + 0.5)
     ok = np.isfinite(iu + iv) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
@@ -317,9 +405,8 @@ def _sample_depth(depth: np.ndarray, pix: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------- layers
 def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers: OverlayLayers, distort: bool,
-                     camera_centre_model: np.ndarray) -> None:
-    w, h = camera.image_size
-    thick = max(1, int(round(img.shape[1] / 256)))
+                     camera_centre_model: np.ndarray, ds: DisplayScale) -> None:
+    thick = ds.stroke_px
     for name, geo in scene._geometry.items():
         is_target = name == scene.target
         if is_target and not layers.target:
@@ -337,10 +424,12 @@ def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers
             if np.any(mask):
                 ys, xs = np.nonzero(mask)
                 if layers.labels:
-                    _text(img, f"TARGET {dist:.0f} mm", (xs.mean() - 30, max(12, ys.min() - 4)), colour,
-                          _font_scale(img))
+                    text = f"TARGET {dist:.0f} mm"
+                    tw = ds.text_width(text)
+                    x = min(max(xs.mean() - 0.5 * tw, ds.margin_px), img.shape[1] - tw - ds.margin_px)
+                    _text(img, text, (x, max(ds.text_height_px + ds.margin_px, ys.min() - ds.gap_px)), colour, ds)
             else:
-                _target_arrow(img, camera, camera_from_model, centre, colour, dist, layers.labels)
+                _target_arrow(img, camera, camera_from_model, centre, colour, dist, layers.labels, ds)
         else:
             if layers.fill_structures:
                 _blend(img, mask, colour, layers.structure_alpha)
@@ -348,7 +437,8 @@ def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers
                 _outline(img, mask, colour, thick)
 
 
-def _target_arrow(img, camera, camera_from_model, centre_model, colour, dist: float, label: bool) -> None:
+def _target_arrow(img, camera, camera_from_model, centre_model, colour, dist: float, label: bool,
+                  ds: DisplayScale) -> None:
     """An arrow at the image border towards an off-screen (or behind-the-camera) target."""
     w, h = camera.image_size
     c = _to_camera(centre_model[None], camera_from_model)[0]
@@ -357,18 +447,25 @@ def _target_arrow(img, camera, camera_from_model, centre_model, colour, dist: fl
     if norm == 0 or not np.isfinite(norm):
         return
     d = direction / norm
-    half = np.array([w / 2.0 - 12, h / 2.0 - 12])
+    inset = max(12.0, ds.margin_px + ds.stroke_px)
+    half = np.array([w / 2.0 - inset, h / 2.0 - inset])
     scale = float(np.min(half / np.maximum(np.abs(d), 1e-9)))
     tip = np.array([camera.cx, camera.cy]) + d * scale
-    tail = tip - d * max(12.0, w / 16.0)
-    cv2.arrowedLine(img, tuple(int(x) for x in tail), tuple(int(x) for x in tip), colour, 2, cv2.LINE_AA,
-                    tipLength=0.4)
+    tail = tip - d * ds.arrow_px
+    cv2.arrowedLine(img, tuple(int(x) for x in tail), tuple(int(x) for x in tip), colour, max(2, ds.stroke_px),
+                    cv2.LINE_AA, tipLength=0.4)
     if label:
-        _text(img, f"target {dist:.0f} mm", (min(max(tail[0] - 30, 2), w - 80), min(max(tail[1], 12), h - 4)),
-              colour, _font_scale(img))
+        text = f"target {dist:.0f} mm"
+        tw = ds.text_width(text)
+        x = min(max(min(tail[0], tip[0]) - 0.5 * tw * (1 + d[0]), ds.margin_px), w - tw - ds.margin_px)
+        y = min(tail[1], tip[1]) - ds.gap_px - ds.stroke_px  # above the arrow, or below it at the top border
+        if y < ds.text_height_px + ds.margin_px:
+            y = max(tail[1], tip[1]) + ds.gap_px + ds.stroke_px + ds.text_height_px
+        y = min(y, h - ds.baseline_px - ds.margin_px)
+        _text(img, text, (x, y), colour, ds)
 
 
-def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, distort: bool) -> None:
+def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, distort: bool, ds: DisplayScale) -> None:
     rings = scene.rings_model
     if rings is None:
         return
@@ -381,12 +478,12 @@ def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, disto
         pix = camera.project(pc, distort=distort)
         vis = np.isfinite(pix).all(axis=1)
         if depth is not None:
-            d = _sample_depth(depth, pix)
+            d = _sample_depth(depth, pix, camera.image_size)
             vis &= ~(np.isfinite(d) & (pc[:, 2] > d + 0.5 + 0.05 * d))
         if not np.any(vis):
             continue
         dist = float(np.linalg.norm(pc.mean(axis=0)))
-        thick = int(np.clip(round(f * 0.25 / max(dist, 1e-6)), 1, 4))
+        thick = int(np.clip(round(f * 0.25 / max(dist, 1e-6)), 1, round(4 * ds.mark_scale)))
         pts = _fixed(pix)
         n = len(pts)
         if np.all(vis):
@@ -398,8 +495,9 @@ def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, disto
                     cv2.line(img, tuple(pts[i]), tuple(pts[j]), colour, thick, cv2.LINE_AA, shift=_SHIFT)
 
 
-def _marker_radius(f: float, radius_mm: float, distance_mm: float) -> float:
-    return float(np.clip(f * radius_mm / max(distance_mm, 1e-6), 2.0, 30.0))
+def _marker_radius(f: float, radius_mm: float, distance_mm: float, mark_scale: float = 1.0) -> float:
+    """Projected radius of a sphere of `radius_mm`, clipped to [2, 30] px x `mark_scale` (DisplayScale)."""
+    return float(np.clip(f * radius_mm / max(distance_mm, 1e-6), 2.0 * mark_scale, 30.0 * mark_scale))
 
 
 #: occlusion test settings of `project_annotations` for exact (oracle) depth
@@ -407,14 +505,16 @@ EXACT_DEPTH_OCCLUSION = {"tolerance_mm": 0.25, "relative_tolerance": 0.0, "occlu
 
 
 def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camera, depth, layers: OverlayLayers,
-                      distort: bool, marker_radius_mm: float, colours, occlusion: dict | None = None) -> None:
+                      distort: bool, marker_radius_mm: float, colours, occlusion: dict | None = None,
+                      ds: DisplayScale | None = None) -> None:
     if not items:
         return
     projected = project_annotations(items, camera, world_from_camera, depth, distort=distort, **(occlusion or {}))
     f = 0.5 * (camera.fx + camera.fy)
     col = _colour("annotation", colours)
     hidden_col = _colour("hidden", colours)
-    fs = _font_scale(img)
+    ds = ds or DisplayScale.for_image(*img.shape[:2])
+    k = ds.mark_scale
     for a, pa in zip(items, projected):
         pix, vis, dist = pa.pixels, pa.visible, pa.distance_mm
         finite = np.isfinite(pix).all(axis=1) & (dist > 0)
@@ -431,38 +531,40 @@ def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camer
                 both = vis[i] and vis[i + 1]
                 if not both and not layers.hidden_annotations:
                     continue
-                thick = int(np.clip(round(f * 0.3 / max(dist[i], 1e-6)), 1, 6)) if both else 1
+                thick = int(np.clip(round(f * 0.3 / max(dist[i], 1e-6)), 1, round(6 * k))) if both else ds.thin_px
                 cv2.line(img, tuple(pts[i]), tuple(pts[i + 1]), col if both else hidden_col, thick, cv2.LINE_AA,
                          shift=_SHIFT)
             anchor = 0
         else:
             if not finite[0]:
                 continue
-            r = _marker_radius(f, marker_radius_mm, dist[0])
+            r = _marker_radius(f, marker_radius_mm, dist[0], k)
             c = tuple(_fixed(pix[0]))
             rr = int(round(r * _SCALE))
             if vis[0]:
                 cv2.circle(img, c, rr, col, -1, cv2.LINE_AA, shift=_SHIFT)
-                cv2.circle(img, c, rr, (0, 0, 0), 1, cv2.LINE_AA, shift=_SHIFT)
+                cv2.circle(img, c, rr, (0, 0, 0), ds.thin_px, cv2.LINE_AA, shift=_SHIFT)
             elif layers.hidden_annotations:
-                cv2.circle(img, c, rr, hidden_col, 1, cv2.LINE_AA, shift=_SHIFT)
+                cv2.circle(img, c, rr, hidden_col, ds.thin_px, cv2.LINE_AA, shift=_SHIFT)
             anchor = 0
         if layers.labels and a.label and finite[anchor] and (vis[anchor] or layers.hidden_annotations):
-            r = _marker_radius(f, marker_radius_mm, dist[anchor])
-            _text(img, a.label, (pix[anchor, 0] + r + 3, pix[anchor, 1] + 4), col if vis[anchor] else hidden_col, fs)
+            r = _marker_radius(f, marker_radius_mm, dist[anchor], k)
+            _text(img, a.label, (pix[anchor, 0] + r + ds.gap_px, pix[anchor, 1] + 0.5 * ds.text_height_px),
+                  col if vis[anchor] else hidden_col, ds)
 
 
-def _draw_hud(img, pose: SyncedPose | None, hud: HudInfo | None, colours, top: int = 0) -> None:
-    fs = _font_scale(img)
-    line = int(round(22 * fs / 0.5))
+def _draw_hud(img, pose: SyncedPose | None, hud: HudInfo | None, colours, top: int = 0,
+              ds: DisplayScale | None = None) -> tuple[int, int, int, int]:
+    """The HUD lines on translucent dark strips at the top left (below the banner `top`).
+
+    Returns the bounding box (x0, y0, x1, y1) of what was drawn, px (x1, y1 exclusive)."""
+    ds = ds or DisplayScale.for_image(*img.shape[:2])
+    h, w = img.shape[:2]
     status = pose.status.value if pose is not None else "MISSING"
     ok = pose is not None and pose.ok
-    col = _colour("ok" if ok else "stale", colours)
     age = f"  age {pose.age_ms:.0f} ms" if pose is not None and np.isfinite(pose.age_ms) else ""
     flags = f" ({pose.flags[0]})" if pose is not None and pose.flags and not ok else ""
-    y = top + line  # below the banner when there is one
-    _text(img, f"TRACKING {status}{age}{flags}", (6, y), col, fs)
-    y += line
+    lines = [(f"TRACKING {status}{age}{flags}", _colour("ok" if ok else "stale", colours))]
     if hud is not None:
         extra = []
         if np.isfinite(hud.latency_ms):
@@ -470,27 +572,44 @@ def _draw_hud(img, pose: SyncedPose | None, hud: HudInfo | None, colours, top: i
         if np.isfinite(hud.fps):
             extra.append(f"{hud.fps:.0f} fps")
         if extra:
-            _text(img, "  ".join(extra), (6, y), _colour("text", colours), fs)
-            y += line
+            lines.append(("  ".join(extra), _colour("text", colours)))
         wcol = _colour({"DANGER": "danger", "CAUTION": "caution"}.get(hud.level, "text"), colours)
-        for msg in hud.warnings:
-            _text(img, msg, (6, y), wcol, fs)
-            y += line
+        lines += [(msg, wcol) for msg in hud.warnings]
+    # one dark strip per line, as wide as its text (a ragged block: less of the view covered than one box)
+    x0, y0 = ds.margin_px, top + ds.margin_px
+    x = x0 + ds.pad_px + ds.font_thickness
+    y = y0 + ds.pad_px + ds.text_height_px  # first baseline
+    x1, y1 = x0, y0
+    for i, (text, colour) in enumerate(lines):
+        top_i = y0 if i == 0 else y - ds.line_px + ds.baseline_px + ds.pad_px
+        bottom_i = y + ds.baseline_px + ds.pad_px
+        right_i = min(w, x0 + 2 * ds.pad_px + ds.text_width(text))
+        bottom_i = min(h, bottom_i)
+        if ds.hud_alpha > 0 and right_i > x0 and bottom_i > top_i:
+            strip = img[top_i:bottom_i, x0:right_i]
+            strip[:] = (strip.astype(np.float32) * (1.0 - ds.hud_alpha)).astype(np.uint8)
+        x1, y1 = max(x1, right_i), max(y1, bottom_i)
+        _text(img, text, (x, y), colour, ds)
+        y += ds.line_px
+    return x0, y0, x1, y1
 
 
-def _draw_stale(img, pose: SyncedPose | None, colours) -> int:
+def _draw_stale(img, pose: SyncedPose | None, colours, ds: DisplayScale | None = None) -> int:
     """Red border and banner; returns the banner's height, px."""
+    ds = ds or DisplayScale.for_image(*img.shape[:2])
     h, w = img.shape[:2]
     col = _colour("stale", colours)
-    border = max(4, w // 64)
-    cv2.rectangle(img, (0, 0), (w - 1, h - 1), col, border)
+    b = min(ds.border_px, h // 2, w // 2)  # a band exactly border_px wide inside the image
+    img[:b], img[h - b:], img[:, :b], img[:, w - b:] = col, col, col, col
     status = pose.status.value if pose is not None else "MISSING"
-    fs = _font_scale(img) * 1.2
+    fs = ds.font_scale * 1.2
+    thickness = ds.font_thickness + 1
     text = f"TRACKING {status}"
-    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, fs, 2)
-    bh = th + base + 8
+    (tw, th), base = cv2.getTextSize(text, _FONT, fs, thickness)
+    pad = max(4, ds.pad_px)
+    bh = th + base + 2 * pad
     cv2.rectangle(img, (0, 0), (w - 1, bh), col, -1)
-    cv2.putText(img, text, ((w - tw) // 2, th + 4), cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 2, cv2.LINE_AA)
+    cv2.putText(img, text, ((w - tw) // 2, th + pad), _FONT, fs, (255, 255, 255), thickness, cv2.LINE_AA)
     return bh
 
 
@@ -498,7 +617,8 @@ def _draw_stale(img, pose: SyncedPose | None, colours) -> int:
 def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
                    annotations: AnnotationStore | Iterable[Annotation] = (), scene: OverlayScene | None = None,
                    depth_mm=None, layers: OverlayLayers = OverlayLayers(), hud: HudInfo | None = None,
-                   distort: bool = False, marker_radius_mm: float = 0.75, exact_depth: bool = False) -> np.ndarray:
+                   distort: bool = False, marker_radius_mm: float = 0.75, exact_depth: bool = False,
+                   display_scale: DisplayScale | None = None) -> np.ndarray:
     """The augmented frame.
 
     Args:
@@ -508,13 +628,16 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
             OK -> the stale state (red border, banner, nothing drawn from the pose).
         annotations: store or iterable of Annotation (world frame).
         scene: registered structures / target / path, or None.
-        depth_mm: (h, w) predicted z-depth of this frame, mm, for occlusion of annotations and rings.
+        depth_mm: (h, w) predicted z-depth of this frame, mm, for occlusion of annotations and rings: of the
+            image's size, or of another size with the same aspect within 1 % (the network's); display pixels
+            are mapped into it with `rescale_pixels`.
         layers: OverlayLayers.
         hud: HudInfo (latency, fps, warnings), drawn when `layers.hud`.
         distort: the frame is the raw (distorted) image.
         marker_radius_mm: physical radius of a point annotation's disc, mm.
         exact_depth: `depth_mm` is exact (the twin's oracle): annotations are occluded by the depth at their own
             sub-pixel position with a 0.25 mm margin, not by the lenient 3x3 max + 1 mm + 5 % meant for network depth.
+        display_scale: text / HUD / line / marker sizes; default `DisplayScale.for_image(h, w)`.
 
     Returns:
         (h, w, 3) uint8 RGB, a new array.
@@ -528,8 +651,13 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
     depth = None
     if depth_mm is not None:
         depth = np.asarray(depth_mm, dtype=np.float64)
-        if depth.shape != (h, w):
-            raise ShapeError(f"depth_mm: expected shape ({h}, {w}), got {depth.shape}")
+        if depth.ndim != 2:
+            raise ShapeError(f"depth_mm: expected shape ({h}, {w}) or another (h, w) of the same aspect, "
+                             f"got {depth.shape}")
+        _map_size(depth.shape, camera.image_size, "depth_mm")  # same aspect within 1 %, else ShapeError
+    if display_scale is not None and not isinstance(display_scale, DisplayScale):
+        raise TypeError(f"display_scale: expected a DisplayScale or None, got {type(display_scale).__name__}")
+    ds = display_scale if display_scale is not None else DisplayScale.for_image(h, w)
     colours = scene.colours if scene is not None else COLOURS
     tracking_ok = pose is not None and pose.ok and np.all(np.isfinite(pose.world_from_tool))
     banner = 0
@@ -539,15 +667,15 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
             camera_from_model = invert_transform(world_from_camera) @ scene.world_from_model
             centre_model = (invert_transform(scene.world_from_model) @ world_from_camera)[:3, 3]
             if layers.structures or layers.target:
-                _draw_structures(out, scene, camera, camera_from_model, layers, distort, centre_model)
+                _draw_structures(out, scene, camera, camera_from_model, layers, distort, centre_model, ds)
             if layers.path:
-                _draw_path(out, scene, camera, camera_from_model, depth, distort)
+                _draw_path(out, scene, camera, camera_from_model, depth, distort, ds)
         if layers.annotations:
             items = annotations.list() if isinstance(annotations, AnnotationStore) else list(annotations)
             _draw_annotations(out, items, camera, world_from_camera, depth, layers, distort, marker_radius_mm,
-                              colours, occlusion=EXACT_DEPTH_OCCLUSION if exact_depth else {})
+                              colours, occlusion=EXACT_DEPTH_OCCLUSION if exact_depth else {}, ds=ds)
     else:
-        banner = _draw_stale(out, pose, colours)
+        banner = _draw_stale(out, pose, colours, ds)
     if layers.hud:
-        _draw_hud(out, pose, hud, colours, top=banner)
+        _draw_hud(out, pose, hud, colours, top=banner, ds=ds)
     return out

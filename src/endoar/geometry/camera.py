@@ -571,3 +571,47 @@ class CameraModel:
             return cls(K=K, dist=dist, image_size=tuple(image_size))
         except ValueError as exc:
             raise DataError(f"{intrinsics_path}: invalid camera: {exc}") from None
+
+
+# -- one pixel mapping between resolutions ------------------------------------------------------------
+def rescale_pixels(pixels, from_size, to_size) -> np.ndarray:
+    """Map pixel coordinates between two resolutions of the same image (pixel-centre convention).
+
+    Pixel centres are at integer coordinates and an image of width w spans [-0.5, w - 0.5]
+    (docs/conventions.md), so the edges map onto the edges:
+
+        u' = (u + 0.5) w' / w - 0.5,   v' = (v + 0.5) h' / h - 0.5
+
+    the mapping `CameraModel.scaled` applies to the intrinsics: for a point X,
+    `rescale_pixels(cam.project(X), cam.image_size, size) == cam.scaled(size).project(X)` up to
+    round-off (distortion acts on normalized coordinates, which the rescaling leaves unchanged).
+
+    Args:
+        pixels: (..., 2) pixel coordinates (u, v) in an image of `from_size`, px. NaN propagates.
+        from_size: (width, height) of the image the pixels are in, px.
+        to_size: (width, height) of the image to map them into, px.
+
+    Returns:
+        (..., 2) float64 pixel coordinates in the image of `to_size`, px.
+
+    Raises:
+        ShapeError: `pixels` not (..., 2). ValueError: a size that is not two positive numbers.
+
+    >>> rescale_pixels([[0.0, 0.0], [511.0, 255.5]], (512, 512), (256, 256)).tolist()
+    [[-0.25, -0.25], [255.25, 127.5]]
+    """
+    uv = check_shape(pixels, "... 2", name="pixels", finite=False)
+    sizes = []
+    for name, size in (("from_size", from_size), ("to_size", to_size)):
+        try:
+            s = np.asarray(size, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            s = np.zeros(0)
+        if s.shape != (2,) or not np.all(np.isfinite(s) & (s > 0)):
+            raise ValueError(f"{name}: expected (width, height) positive numbers, got {size!r}")
+        sizes.append(s)
+    scale = sizes[1] / sizes[0]
+    return (uv + 0.5) * scale - 0.5
+
+
+__all__.append("rescale_pixels")
