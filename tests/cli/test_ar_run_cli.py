@@ -58,7 +58,7 @@ def _args(d, *extra):
 
 
 def test_feature_ar_run_video_file_and_mcap_tracker(session, capsys, tmp_path):
-    from endoar.pipeline.ar_runner import TOPIC_OVERLAY
+    from endoar.pipeline.sinks import TOPIC_OVERLAY
     from endoar.io.mcap import read_depth, read_tracking, read_video
 
     d, n_frames, n_samples = session

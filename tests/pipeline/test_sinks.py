@@ -1,4 +1,4 @@
-"""SlicerBridge on loopback: scope TRANSFORM, overlay/depth IMAGE and annotation POINT arrive as sent."""
+"""Sinks: SlicerBridge on loopback: scope TRANSFORM, overlay/depth IMAGE and annotation POINT arrive as sent."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from endoar.ar.annotations import Annotation
-from endoar.ar.slicer_bridge import SlicerBridge, annotation_points
+from endoar.pipeline.sinks import SlicerBridge, annotation_points
 from endoar.devices.igtl import RAS_FROM_LPS, IGTLReceiver, image_from_message, points_from_message
 from endoar.errors import DeviceError
 from endoar.geometry.transforms import make_transform
@@ -19,11 +19,6 @@ class _Store:
 
     def list(self):
         return self.items
-
-
-class _Pipe:
-    def __init__(self, items):
-        self.annotations = _Store(items)
 
 
 class _Result:
@@ -45,7 +40,7 @@ def test_feature_loopback_transform_images_points(rng):
              Annotation("p1", "polyline", [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.5, 0.0]])]
     with SlicerBridge(0) as bridge, IGTLReceiver("127.0.0.1", bridge.port) as rx:
         assert rx.wait_connected(3.0) and bridge.sender.wait_clients(1, 3.0)
-        bridge.write_live(_Result(SyncedPose.fixed(world_from_camera), overlay, depth), _Pipe(items))
+        bridge.attach(_Store(items)).write(_Result(SyncedPose.fixed(world_from_camera), overlay, depth))
         got = {d: rx.wait_message(d, 0, 3.0) for d in ("ScopeToModel", "Overlay", "Depth", "Annotations")}
     for d, g in got.items():
         assert g is not None, d
@@ -65,7 +60,7 @@ def test_feature_no_transform_while_tracking_not_ok(rng):
     overlay = np.zeros((8, 8, 3), np.uint8)
     with SlicerBridge(0, depth_format="uint16") as bridge, IGTLReceiver("127.0.0.1", bridge.port) as rx:
         assert rx.wait_connected(3.0) and bridge.sender.wait_clients(1, 3.0)
-        bridge.write_live(_Result(stale, overlay, np.full((8, 8), 2.5, np.float32)), _Pipe([]))
+        bridge.attach(_Store([])).write(_Result(stale, overlay, np.full((8, 8), 2.5, np.float32)))
         depth = rx.wait_message("Depth", 0, 3.0)
         assert rx.wait_message("ScopeToModel", 0, 0.3) is None
     assert bridge.n_transforms == 0

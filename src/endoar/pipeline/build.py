@@ -133,6 +133,13 @@ def oracle_predictor(depth_size, noise_mm: float = 0.1, seed: int = 0) -> Callab
     return predict
 
 
+def _with_bridge(sinks: Sequence, bridge, pipeline: ARPipeline) -> list:
+    out = list(sinks)
+    if bridge is not None:
+        out.append(bridge.attach(pipeline.annotations))
+    return out
+
+
 def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None, depth_size=None, seed: int = 0,
                 tracker_latency_s: float = 0.08, tracker_jitter_s: float = 0.0, compensation: str = "estimated",
                 latency_estimate_s: float | None = None, tracker: Iterable[TrackingSample] | None = None,
@@ -142,8 +149,8 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
                 oracle_noise_mm: float = 0.1, temporal_filter: bool = True, warp: bool = True,
                 overlay_scene: OverlayScene | None = None, draw_structures: bool = True, guidance="auto",
                 layers: OverlayLayers | None = None, annotations: AnnotationStore | None = None,
-                stale_ms: float = 100.0, recorder=None, sinks: Sequence = (), exact_depth: bool | None = None,
-                rate_hz: float | None = None) -> Runner:
+                stale_ms: float = 100.0, recorder=None, bridge=None, sinks: Sequence = (),
+                exact_depth: bool | None = None, rate_hz: float | None = None) -> Runner:
     """The AR chain on the twin, on a simulated clock (module docstring).
 
     Args:
@@ -171,6 +178,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
         temporal_filter, warp: depth filter over time; warp the latest depth into the current frame.
         overlay_scene, draw_structures, guidance ("auto": a GuidanceMonitor over the scene's structures when
             drawn; None: off), layers, annotations, stale_ms, recorder, sinks: as `ARPipeline` / `Runner`.
+        bridge: a started `SlicerBridge` (a sink; it sends the chain's annotations), or None.
         exact_depth: tight occlusion test (default: on for the oracle path).
         rate_hz: video frame rate (default: the trajectory's samples).
 
@@ -236,7 +244,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
                           annotations=annotations, exact_depth=(depth_path == "oracle") if exact_depth is None
                           else exact_depth, stale_ms=stale_ms, display_cost=display_cost)
     video = SimulatedEndoscopeSource(scene, trajectory, rate_hz=rate_hz, t0_ns=0)
-    runner = Runner(pipeline, video, tracker, sinks=sinks, clock=clock,
+    runner = Runner(pipeline, video, tracker, sinks=_with_bridge(sinks, bridge, pipeline), clock=clock,
                     video_latency=video_latency if video_latency is not None else LatencyModel.constant(0.1),
                     recorder=recorder)
     runner.describe = {  # what the chain ran on: a figure is endoar's only where these say "estimated"
@@ -259,6 +267,7 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
                   sinks: Sequence = (), undistort: bool = False, temporal_filter: bool = False, warp: bool = True,
                   warp_refine: int = 1, stale_ms: float = 100.0, max_extrapolation_ms: float = 50.0,
                   wait_ms: float = 0.0, delay_line: bool = False, layers: OverlayLayers | None = None, recorder=None,
+                  bridge=None,
                   clock: Callable[[], int] = WALL_CLOCK, log_every_s: float = 10.0, guidance=None,
                   stop_on_source_end: bool = True) -> Runner:
     """The AR chain on real devices (video + tracker Sources), on the wall clock (threads).
@@ -309,7 +318,7 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         newest = buffer.latest_t_ns()
         return (newest is not None and newest >= frame.t_ns + lat_ns) or clock() - frame.t_ns >= max_wait_ns
 
-    runner = Runner(pipeline, video, tracker, sinks=sinks, clock=clock, recorder=recorder, log_every_s=log_every_s,
+    runner = Runner(pipeline, video, tracker, sinks=_with_bridge(sinks, bridge, pipeline), clock=clock, recorder=recorder, log_every_s=log_every_s,
                     stop_on_source_end=stop_on_source_end, frame_ready=pose_arrived if delay_line else None)
     runner.describe = {"depth_source": "none" if estimator is None else getattr(estimator, "path", "network"),
                        "pose_source": "tracker", "compensation": "given", "latency_compensated_ms": 1e3 * lat,

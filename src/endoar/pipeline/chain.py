@@ -229,10 +229,14 @@ class ARPipeline:
             image = self._run("undistort", lambda: self.undistort(image), ms, errors, image)
         est, new_depth, depth, aligned = None, False, None, False
         if self.depth is not None:
-            infer_ms = self.depth.offer(image, t_ns, video.frame_number, pose, now_ns, truth)
-            if infer_ms:
-                ms["depth"] = infer_ms
-                self.times.record("depth", infer_ms)
+            if self.depth.running:  # the hand-over to the worker thread (its compute time: depth.counters())
+                self._run("depth", lambda: self.depth.offer(image, t_ns, video.frame_number, pose, now_ns, truth),
+                          ms, errors, 0.0)
+            else:  # inline: the inference's compute time, on the frames that start one
+                infer_ms = self.depth.offer(image, t_ns, video.frame_number, pose, now_ns, truth)
+                if infer_ms:
+                    ms["depth"] = infer_ms
+                    self.times.record("depth", infer_ms)
             est, new_depth = self.depth.latest(now_ns)
             depth, aligned = self._run("warp", lambda: self.warp(est, pose, t_ns), ms, errors, (None, False))
         use_depth = depth if aligned else None

@@ -9,7 +9,7 @@ half a PNG):
     axial.png, coronal.png, sagittal.png   the slices through the tip with the crosshair (`endoar.ar.triplanar`)
     navigation.png                         the augmented view (left) and the three slices (right), one screen
 
-As a sink of `build_ar_runner` (`write(frame)`), it reads the frame's displayed `ARView` (pose and overlay).
+As a sink of the AR chain (`write(frame)`), it reads the displayed `ARFrame`'s pose and overlay.
 """
 
 from __future__ import annotations
@@ -139,10 +139,8 @@ class PlanViews:
         return True
 
     def write(self, frame) -> None:
-        """Sink of `build_ar_runner`: the frame's displayed ARView."""
-        view = frame.data.get("ar")
-        if view is not None:
-            self.update(view.pose.world_from_tool, frame.t_ns / 1e9, view.overlay, ok=view.pose.ok)
+        """Sink of the AR chain: a displayed ARFrame's pose and overlay."""
+        self.update(frame.pose.world_from_tool, frame.t_ns / 1e9, frame.overlay, ok=frame.pose.ok)
 
     def summary(self) -> dict:
         """JSON-ready counters and files."""

@@ -23,7 +23,7 @@ sink never slows the chain. A failing stage is caught by the chain, a failing si
 live pipeline keeps running.
 
 `recorder` (a `McapRecorder`): every tracker sample, the raw frames (`/video`), the overlays
-(`TOPIC_OVERLAY`), each new depth result (`/depth`) and every annotation. Failures to write are counted
+(`endoar.pipeline.sinks.TOPIC_OVERLAY`), each new depth result (`/depth`) and every annotation. Failures to write are counted
 and logged, never raised into the chain.
 """
 
@@ -39,13 +39,13 @@ from endoar.pipeline.chain import ARPipeline
 from endoar.pipeline.clock import WALL_CLOCK, LatencyModel, is_simulated
 from endoar.pipeline.stages import ARFrame
 from endoar.streams.latest import LatestValue
-from endoar.streams.records import DepthFrame, TrackingSample, VideoFrame
+from endoar.pipeline.sinks import RecorderSink
+from endoar.streams.records import TrackingSample, VideoFrame
 
-__all__ = ["Runner", "TOPIC_OVERLAY", "RecorderSink"]
+__all__ = ["Runner"]
 
 logger = logging.getLogger(__name__)
 
-TOPIC_OVERLAY = "/overlay"  # recorded augmented frames (raw frames go to /video)
 
 
 class _RateLimitedLog:
@@ -68,24 +68,6 @@ class _RateLimitedLog:
             self._last[key] = now
         more = f" (+{n} more since last report)" if n else ""
         logger.warning("%s raised %s: %s%s", key, type(exc).__name__, exc, more, exc_info=last is None)
-
-
-class RecorderSink:
-    """Raw frame -> /video, overlay -> /overlay, each new depth result -> /depth (a `McapRecorder`)."""
-
-    name = "mcap"
-
-    def __init__(self, recorder) -> None:
-        self.recorder = recorder
-
-    def write(self, frame: ARFrame) -> None:
-        rec = self.recorder
-        rec.write_video(VideoFrame(frame.t_ns, frame.frame_number, frame.image))
-        rec.write_video(VideoFrame(frame.t_ns, frame.frame_number, frame.overlay), topic=TOPIC_OVERLAY)
-        est = frame.depth_estimate
-        if frame.new_depth and est is not None:
-            rec.write_depth(DepthFrame(t_ns=est.ready_ns, frame_number=est.frame_number, depth_mm=est.depth_mm,
-                                       source_t_ns=est.t_ns))
 
 
 class _Sink:

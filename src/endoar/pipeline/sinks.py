@@ -1,6 +1,8 @@
-"""Stream the live AR state to 3D Slicer over OpenIGTLink (`endoar.devices.igtl`).
+"""Sinks of the live AR chain: each takes an `ARFrame` (`write(frame)`), on its own thread in a threaded run.
 
-Per displayed frame (`write_live(result)`, a sink of `pipeline.live.LiveTwinPipeline`):
+- `RecorderSink`: raw frame -> `/video`, overlay -> `TOPIC_OVERLAY`, each new depth result -> `/depth` (a
+  `McapRecorder`; the runner adds the tracking samples and the annotations).
+- `SlicerBridge`: the live state to 3D Slicer over OpenIGTLink (`endoar.devices.igtl`), per displayed frame:
 
 | device | message | content | Slicer node |
 |---|---|---|---|
@@ -9,9 +11,11 @@ Per displayed frame (`write_live(result)`, a sink of `pipeline.live.LiveTwinPipe
 | `Depth` | IMAGE float32 mm (or uint16 um) | the latest depth warped into the frame | scalar volume |
 | `Annotations` | POINT | every annotation's points (LPS -> RAS), named by label or id | markups point list |
 
-The tracking status is not in TRANSFORM v1 messages: while it is not OK no transform is sent (Slicer
-keeps the last one) and the overlay image carries the red "TRACKING ..." banner. Annotations are sent
-when the store changes (and every `points_every` frames so a late client gets them).
+  The tracking status is not in TRANSFORM v1 messages: while it is not OK no transform is sent (Slicer keeps the
+  last one) and the overlay image carries the red "TRACKING ..." banner. Annotations (the store given to
+  `attach`) are sent when the store changes (and every `points_every` frames so a late client gets them).
+- `TipPathSink`: the displayed OK tip positions into a `TipPath` (the review's path).
+- `endoar.pipeline.plan_views.PlanViews` (tri-planar views) is a sink too.
 """
 
 from __future__ import annotations
@@ -22,8 +26,11 @@ import numpy as np
 
 from endoar.devices.igtl import DEFAULT_PORT, IGTLSender, IGTLServer
 from endoar.errors import DeviceError
+from endoar.streams.records import DepthFrame, VideoFrame
 
-__all__ = ["SlicerBridge", "annotation_points"]
+__all__ = ["SlicerBridge", "annotation_points", "RecorderSink", "TipPathSink", "TOPIC_OVERLAY"]
+
+TOPIC_OVERLAY = "/overlay"  # recorded augmented frames (raw frames go to /video)
 
 logger = logging.getLogger(__name__)
 
@@ -74,6 +81,7 @@ class SlicerBridge:
         self.image_every, self.points_every = int(image_every), int(points_every)
         self.depth_format = depth_format
         self._points_version = -1
+        self.annotations = None
         self.n_frames = 0
         self.n_transforms = 0
 
@@ -115,19 +123,55 @@ class SlicerBridge:
         names, pts = annotation_points(annotations)
         self.sender.send_points(self.points_device, names, pts, space="LPS", rgba=(255, 140, 0, 255), diameter_mm=1.5)
 
-    def write_live(self, result, pipeline=None) -> None:
-        """Sink of `LiveTwinPipeline`: pose (if OK), images (every `image_every`), annotations (on change)."""
-        ts = result.t_ns / 1e9
-        if result.pose.ok:
-            self.send_pose(result.pose.world_from_tool, ts)
+    def attach(self, annotations) -> "SlicerBridge":
+        """The AnnotationStore whose annotations are sent (the chain's)."""
+        self.annotations = annotations
+        return self
+
+    def write(self, frame) -> None:
+        """Sink: pose (if OK), images (every `image_every`), annotations (on change) of a displayed ARFrame."""
+        ts = frame.t_ns / 1e9
+        if frame.pose.ok:
+            self.send_pose(frame.pose.world_from_tool, ts)
         if self.n_frames % self.image_every == 0:
-            self.sender.send_image(self.overlay_device, np.ascontiguousarray(result.overlay, dtype=np.uint8),
+            self.sender.send_image(self.overlay_device, np.ascontiguousarray(frame.overlay, dtype=np.uint8),
                                    timestamp_s=ts)
-            if result.depth_mm is not None:
-                self.send_depth(result.depth_mm, ts)
-        if pipeline is not None:
-            store = pipeline.annotations
+            if frame.depth_mm is not None:
+                self.send_depth(frame.depth_mm, ts)
+        store = self.annotations
+        if store is not None:
             if store.version != self._points_version or self.n_frames % self.points_every == 0:
                 self.send_annotations(store.list())
                 self._points_version = store.version
         self.n_frames += 1
+
+
+class RecorderSink:
+    """Raw frame -> /video, overlay -> /overlay, each new depth result -> /depth (a `McapRecorder`)."""
+
+    name = "mcap"
+
+    def __init__(self, recorder) -> None:
+        self.recorder = recorder
+
+    def write(self, frame) -> None:
+        rec = self.recorder
+        rec.write_video(VideoFrame(frame.t_ns, frame.frame_number, frame.image))
+        rec.write_video(VideoFrame(frame.t_ns, frame.frame_number, frame.overlay), topic=TOPIC_OVERLAY)
+        est = frame.depth_estimate
+        if frame.new_depth and est is not None:
+            rec.write_depth(DepthFrame(t_ns=est.ready_ns, frame_number=est.frame_number, depth_mm=est.depth_mm,
+                                       source_t_ns=est.t_ns))
+
+
+class TipPathSink:
+    """The displayed OK tip positions (world_from_camera translation, mm) into a `TipPath`."""
+
+    name = "tip_path"
+
+    def __init__(self, tip_path) -> None:
+        self.tip_path = tip_path
+
+    def write(self, frame) -> None:
+        if frame.pose.ok:
+            self.tip_path.add(np.asarray(frame.pose.world_from_tool)[:3, 3])
