@@ -208,3 +208,17 @@ def test_exception_camera_of_another_size(scene, traj):
         twin_runner(scene, traj, depth_path="oracle", camera=scene.camera.scaled((64, 64)))
     with pytest.raises(ShapeError, match="camera: expected a CameraModel"):
         twin_runner(scene, traj, depth_path="oracle", camera=np.eye(3))
+
+
+def test_feature_depth_at_the_network_size_beside_a_larger_display(scene, traj):
+    """Depth at half the display's size: the chain warps and filters it with the scaled camera, clicks read it at
+    the mapped pixel and back-project through the display camera, and the annotation stays anchored."""
+    pipe, ann, errs, clicked = _run(scene, traj, depth_size=(48, 48))
+    assert pipe.depth.camera.image_size == (48, 48) and pipe.depth.filter.camera is pipe.depth.camera
+    assert clicked.depth_mm.shape == (48, 48) and len(errs) > 20
+    assert errs.max() < 2.0  # px at the 96 x 96 display
+    u, v = ann.pixels_px[0]
+    d_true = clicked.true_depth_mm[int(round(v)), int(round(u))]
+    p_cam = scene.camera.backproject(np.array([[u, v]]), np.array([d_true]), undistort=True)[0]
+    p_true = clicked.true_world_from_camera[:3, :3] @ p_cam + clicked.true_world_from_camera[:3, 3]
+    assert np.linalg.norm(ann.points_world[0] - p_true) < 0.5  # mm: nearest depth pixel of a half-size map
