@@ -101,6 +101,26 @@ def test_feature_structure_silhouette_matches_analytic_sphere(camera):
     assert abs(mask.sum() - disc.sum()) / disc.sum() < 0.02
 
 
+def test_feature_structures_at_display_size_filled_coarse_match_the_analytic_disc():
+    """At 1024 x 1024 the overlay fills silhouettes at MASK_SIDE_PX and scales them up: still the analytic disc."""
+    from endoar.ar.overlay import MASK_SIDE_PX
+
+    big = CameraModel.from_fov(70.0, (1024, 1024))
+    radius, dist = 4.0, 25.0
+    sphere = trimesh.creation.icosphere(4, radius=radius)
+    sphere.apply_translation([0.0, 0.0, dist])
+    scene = OverlayScene(structures={"carotid_left": sphere})
+    img = np.full((1024, 1024, 3), 100, np.uint8)
+    out = render_overlay(img, big, SyncedPose.fixed(np.eye(4)), scene=scene,
+                         layers=OverlayLayers(hud=False, outline_structures=False))
+    mask = np.any(out != img, axis=2)
+    r_px = big.fx * np.tan(np.arcsin(radius / dist))
+    yy, xx = np.mgrid[0:1024, 0:1024]
+    disc = np.hypot(xx - big.cx, yy - big.cy) <= r_px
+    assert (mask & disc).sum() / (mask | disc).sum() > 0.98  # coarse fill at 256 px, 4x up
+    assert MASK_SIDE_PX < 1024
+
+
 def test_feature_structures_filled_outlined_target_highlighted(camera, frame):
     carotid = trimesh.creation.icosphere(3, radius=3.0)
     carotid.apply_translation([-8.0, 0.0, 30.0])

@@ -404,9 +404,25 @@ def _sample_depth(depth: np.ndarray, pix: np.ndarray, image_size=None) -> np.nda
 
 
 # ---------------------------------------------------------------------- layers
+#: Structure silhouettes are filled at most this fine (short side, px) and scaled up to the display: filling
+#: thousands of triangles costs in proportion to the pixels, and a silhouette needs no more detail than this.
+MASK_SIDE_PX = 256
+
+
+def _mask_camera(camera: CameraModel) -> CameraModel | None:
+    """The camera scaled down to `MASK_SIDE_PX` on its short side (None: already that small)."""
+    w, h = camera.image_size
+    s = MASK_SIDE_PX / min(w, h)
+    if s >= 1.0:
+        return None
+    return camera.scaled((max(1, int(round(w * s))), max(1, int(round(h * s)))))
+
+
 def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers: OverlayLayers, distort: bool,
                      camera_centre_model: np.ndarray, ds: DisplayScale) -> None:
     thick = ds.stroke_px
+    small = _mask_camera(camera)
+    w, h = camera.image_size
     for name, geo in scene._geometry.items():
         is_target = name == scene.target
         if is_target and not layers.target:
@@ -414,7 +430,11 @@ def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers
         if not is_target and not layers.structures:
             continue
         colour = _colour(name, scene.colours)
-        mask = structure_mask(geo, camera, camera_from_model, distort=distort)
+        if small is None:
+            mask = structure_mask(geo, camera, camera_from_model, distort=distort)
+        else:  # filled at MASK_SIDE_PX, scaled up (linear, half coverage) to the display
+            coarse = structure_mask(geo, small, camera_from_model, distort=distort).astype(np.uint8) * 255
+            mask = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR) >= 128
         if is_target:
             if layers.fill_structures:
                 _blend(img, mask, colour, layers.target_alpha)
