@@ -112,7 +112,10 @@ def test_feature_raising_stage_does_not_stop_the_threaded_runner(caplog):
         st = r.run(timeout=20)
     assert sink[-1].frame_number == n - 1  # it kept running to the end
     failed = [f for f in sink if f.errors]
-    assert st["stage_errors"]["guidance"] == len(failed) == sum(1 for i in range(len(monitor.calls)) if i % 3 == 0)
+    assert st["stage_errors"]["guidance"] == sum(1 for i in range(len(monitor.calls)) if i % 3 == 0) >= 3
+    sunk = st["sinks"]["append"]
+    assert sunk["written"] + sunk["dropped"] == st["frames_processed"]  # a sink may skip frames (latest value)
+    assert 1 <= len(failed) <= st["stage_errors"]["guidance"]
     for f in failed:
         assert f.errors[0].startswith("guidance: ValueError: call") and f.guidance is None
         assert f.overlay.shape == f.image.shape  # the frame was still drawn
