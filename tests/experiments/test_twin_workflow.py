@@ -37,19 +37,40 @@ def truth(scene):
 # ---------------------------------------------------------------------- 1. scope
 def test_feature_scope_calibration_recovers_lens_handeye_and_latency(scene):
     res = tw.calibrate_scope(scene, n_views=10, sweep_s=4.0, seed=0)
-    # 0.2 px per coordinate: the 2-D RMS is sqrt(2) * 0.2 = 0.28 px (a little less: the fit absorbs some)
-    assert 0.2 < res.calibration.rms_px < 0.32
+    # rendered views, OpenCV's corners: most boards found, the corners ~0.1 px from the lens's projection
+    assert res.corners == "detected" and res.n_detected - res.n_rejected >= 7
+    assert len(res.image_points) == res.calibration.n_views == res.n_detected - res.n_rejected
+    assert 0.03 < res.detection_rms_px < 0.25
+    # the fit's residual is the detector's error less what the 9 lens + 6 pose parameters absorb
+    assert 0.03 < res.calibration.rms_px <= res.detection_rms_px + 0.01
     assert res.focal_error_px < 0.5  # at the 64 px pipeline size (f ~ 27 px)
     assert res.mapping_error_px[1] < 0.5  # px anywhere in the field of view
     assert res.handeye_rotation_error_deg < 1.0 and res.handeye_translation_error_mm < 2.0
     assert abs(res.latency_error_ms) < 10.0 and res.latency.correlation > 0.9
+    assert res.sweep_corners == "detected" and res.n_sweep_frames > 100  # of 120 rendered sweep frames
     assert res.camera.image_size == scene.camera.image_size
     d = json.loads(json.dumps(res.to_dict()))
     assert d["true_latency_ms"] == pytest.approx(80.0) and d["calibration_size"] == [256, 256]
+    assert d["corners"] == "detected" and d["detection_rms_px"] == pytest.approx(res.detection_rms_px)
+
+
+def test_feature_projected_corners_keep_the_former_noise_model(scene):
+    res = tw.calibrate_scope(scene, n_views=10, corners="projected", temporal=False, seed=0)
+    # 0.2 px per coordinate: the 2-D RMS is sqrt(2) * 0.2 = 0.28 px (a little less: the fit absorbs some)
+    assert 0.2 < res.calibration.rms_px < 0.32 and 0.2 < res.detection_rms_px < 0.34
+    assert res.n_detected == 10 and res.n_rejected == 0 and res.focal_error_px < 0.5
+
+
+def test_exception_no_board_detected_in_enough_views(scene):
+    # a lens so defocused that no detector finds the board
+    with pytest.raises(CalibrationError, match="detected in only 0 of 4 views"):
+        tw.calibrate_scope(scene, n_views=4, temporal=False, render_options={"blur_sigma_px": 8.0})
+    with pytest.raises(ValueError, match="corners"):
+        tw.calibrate_scope(scene, corners="guessed")
 
 
 def test_feature_noise_free_corners_give_the_exact_lens(scene):
-    res = tw.calibrate_scope(scene, n_views=8, noise_px=0.0, temporal=False, seed=1)
+    res = tw.calibrate_scope(scene, n_views=8, noise_px=0.0, temporal=False, seed=1, corners="projected")
     assert res.calibration.rms_px < 1e-6
     assert res.focal_error_px < 1e-6 and np.abs(res.dist_error).max() < 1e-6
     # the hand-eye error is then only the averaged EM noise
@@ -136,7 +157,9 @@ def test_feature_handeye_error_moves_the_annotations(scene, truth):
 
 
 def test_feature_whole_workflow_on_estimates(scene):
-    res = tw.run_workflow(scene, seed=0, depth_path="oracle", calibration_options={"n_views": 10, "sweep_s": 4.0},
+    # detected corners in the static views; the sweep's corners projected (the rendered sweep is tested above)
+    res = tw.run_workflow(scene, seed=0, depth_path="oracle",
+                          calibration_options={"n_views": 10, "sweep_s": 4.0, "sweep_corners": "projected"},
                           flythrough_options={"depth_latency_s": 0.1, "end_fraction": 0.2, "guidance_every": 2})
     assert res.scope.handeye_rotation_error_deg < 1.0 and res.scope.handeye_translation_error_mm < 2.0
     assert res.pointer.tip_error_mm < 1.0

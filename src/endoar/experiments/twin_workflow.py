@@ -3,15 +3,23 @@
 Every step does what the operating room would do, with the project's own modules, and scores the
 estimate against the twin's ground truth. Later steps use the earlier steps' estimates, never the truth:
 
-1. `calibrate_scope` (thesis 2.2.1.1, 2.3.2): a chessboard's inner corners are projected through the
-   scope's true lens (`CameraModel.project`, distortion on) from varied board poses, Gaussian pixel noise
-   is added (the detector's error), and `calibration.camera.calibrate_from_correspondences` recovers K and
-   the distortion. For each view the scope is held still and the simulated EM tracker
-   (`devices.em.SimulatedEMTracker`, Aurora-like noise) reports the sensor pose, averaged over the dwell;
-   `cv2.solvePnP` with the *calibrated* camera gives `camera_from_pattern`; `calibration.handeye`
-   ("refined") solves AX = XB for `sensor_from_camera`. A short free-hand sweep in front of the board,
-   video stamped at capture and EM stamped at arrival, gives the EM latency by
-   `calibration.temporal.estimate_time_offset` (the latency the live sync compensates).
+1. `calibrate_scope` (thesis 2.2.1.1, 2.3.2): the path a user's data take. From varied board poses a
+   chessboard is *rendered* through the scope's true lens, distortion included
+   (`render.chessboard.render_chessboard`: supersampled rays through the lens meet the board plane,
+   anti-aliased, lit from the tip with inverse-square fall-off and vignetting, blurred, sensor noise),
+   its inner corners are *detected* in the image (`detect_board_corners`: `cv2.findChessboardCorners`,
+   else `cv2.findChessboardCornersSB`, refined by `cv2.cornerSubPix`, the grid's order fixed from the
+   board's own colours, never from the truth); views whose board is not found are skipped. The
+   detected corners' distance from their true projection is scored (`detection_rms_px`), never used.
+   `calibration.camera.calibrate_from_correspondences` recovers K and the distortion. For each view the
+   scope is held still and the simulated EM tracker (`devices.em.SimulatedEMTracker`, Aurora-like
+   noise) reports the sensor pose, averaged over the dwell; `cv2.solvePnP` with the *calibrated* camera
+   gives `camera_from_pattern`; `calibration.handeye` ("refined") solves AX = XB for
+   `sensor_from_camera`. A short free-hand sweep in front of the board (every frame rendered and detected
+   the same way; frames without a full board are dropped), video stamped at capture and EM
+   stamped at arrival, gives the EM latency by `calibration.temporal.estimate_time_offset` (the latency
+   the live sync compensates). `corners="projected"` keeps the former shortcut (corners projected
+   through the true lens plus Gaussian pixel noise) for comparison.
 2. `calibrate_pointer` (thesis 2.3.1): an EM stylus pivots about a divot; `calibration.pivot` (AOS)
    gives the tip in the sensor frame.
 3. `register_phantom` (thesis 2.3.3, 4.3.1 step III): the calibrated stylus touches each landmark and
@@ -19,7 +27,10 @@ estimate against the twin's ground truth. Later steps use the earlier steps' est
    the *estimated* pivot offset), `registration.points.register_points` gives `tracker_from_model`, and
    `registration.errors.evaluate_registration` reports FRE, the measured TRE at the critical-structure
    centroids and Fitzpatrick's predicted TRE (eq. 2.22, FLE estimated from the FRE), against the 2 mm bar.
-4. `fly_through` (thesis 4.2.4): `pipeline.live.LiveTwinPipeline` along a centreline fly-through with
+   Eq. 2.22 predicts an RMS over registrations; `repeat_registration` compares it like with like: the
+   measured RMS TRE per target over K repeated acquisitions (new touch, stylus and EM noise each) beside
+   the prediction from the FLE of the pooled FRE.
+4. `fly_through` (thesis 4.2.4): the AR chain (`pipeline.build.twin_runner`) along a centreline fly-through with
    the estimated hand-eye, registration, latency and intrinsics; scripted clicks and one drag are placed
    early on wall pixels, and in every later frame each annotation's drawn position is compared with
    where its true surface point appears (eq. 2.24, mm on the re-projected plane, as in `ar.stability`);
@@ -66,8 +77,15 @@ from endoar.geometry.transforms import (
     transform_points,
 )
 from endoar.registration.acquisition import detect_dwells, require_dwell_count, tip_in_reference
-from endoar.registration.errors import RegistrationReport, evaluate_registration, reprojection_error_mm
+from endoar.registration.errors import (
+    RegistrationReport,
+    estimate_fle,
+    evaluate_registration,
+    predicted_tre,
+    reprojection_error_mm,
+)
 from endoar.registration.points import PointRegistration, register_points
+from endoar.render.chessboard import render_chessboard
 
 __all__ = [
     "BOARD_CORNERS",
@@ -76,21 +94,31 @@ __all__ = [
     "ScopeCalibrationResult",
     "PointerCalibrationResult",
     "PhantomRegistrationResult",
+    "RepeatedRegistrationResult",
     "FlythroughResult",
     "TwinWorkflowResult",
     "board_views",
+    "detect_board_corners",
     "calibrate_scope",
     "calibrate_pointer",
     "register_phantom",
+    "repeat_registration",
     "fly_through",
     "run_workflow",
 ]
 
 logger = logging.getLogger(__name__)
 
-#: Chessboard inner corners (cols, rows) and square side of the scope's calibration target, mm.
-BOARD_CORNERS = (8, 6)
+#: Chessboard inner corners (cols, rows) and square side of the scope's calibration target, mm. cols != rows
+#: and cols + rows odd: the detected grid's order is then fixed up to 180 deg by its shape, and the colour of
+#: the squares (the origin square black, the diagonally opposite one white) settles the rest.
+BOARD_CORNERS = (9, 6)
 BOARD_SQUARE_MM = 1.5
+#: How the calibration views are rendered (`render.chessboard.render_chessboard` keyword arguments).
+BOARD_RENDER = {"supersample": 4, "blur_sigma_px": 0.5, "noise_std": 2.0, "vignetting": 0.35, "falloff": True}
+#: The temporal sweep's frames, rendered like the static views (~7 ms a frame at 256 x 256: only pixels at
+#: colour edges are supersampled).
+SWEEP_RENDER = dict(BOARD_RENDER)
 #: The EM stylus: tip 18 mm ahead of its sensor along the sensor's z (the pointer of tests/cli).
 STYLUS_TIP_MM = (0.0, 0.0, 18.0)
 #: Where the calibration board and the pivot divot sit in the model (world) frame, mm: beside the phantom.
@@ -131,10 +159,20 @@ class ScopeCalibrationResult:
         latency: the TimeOffset of the sweep (None when not run).
         latency_estimate_s: estimated EM latency (-offset), s (None when not run).
         true_latency_s: the simulated tracker's latency, s.
-        noise_px: corner noise std, px.
-        n_views: board views used.
+        noise_px: std of the Gaussian noise added to projected corners, px (`corners="projected"` only;
+            rendered views carry sensor noise in grey levels instead).
+        n_views: board poses shown to the scope.
         calibration_size: (w, h) of the calibration images, px.
-        image_points: list of (M, 2) noisy corners per view at `calibration_size`, px (for plots).
+        image_points: list of (M, 2) corners per used view at `calibration_size`, px: detected (or
+            projected + noise), in the order of `chessboard_object_points` (for plots).
+        corners: "detected" (rendered images, detected corners) or "projected".
+        n_detected: views whose board was found (== n_views for "projected").
+        n_rejected: of those, views dropped by the outlier check (a corner > max(1 px, 4 x RMS) off the
+            first fit); the calibration uses `n_detected - n_rejected` views.
+        detection_rms_px, detection_max_px: RMS and max distance of the used views' corners from their true
+            projection, px at `calibration_size` (scored only; None without views).
+        sweep_corners: how the temporal sweep got its corners ("detected" / "projected"; None: not run).
+        n_sweep_frames: sweep video frames with a usable board (0: not run).
     """
 
     camera: CameraModel
@@ -156,6 +194,13 @@ class ScopeCalibrationResult:
     n_views: int
     calibration_size: tuple = ()
     image_points: list = field(default_factory=list, repr=False)
+    corners: str = "projected"
+    n_detected: int = 0
+    n_rejected: int = 0
+    detection_rms_px: float | None = None
+    detection_max_px: float | None = None
+    sweep_corners: str | None = None
+    n_sweep_frames: int = 0
 
     @property
     def latency_error_ms(self) -> float | None:
@@ -183,6 +228,10 @@ class ScopeCalibrationResult:
             "true_latency_ms": 1e3 * float(self.true_latency_s),
             "latency_error_ms": _f(self.latency_error_ms) if self.latency_error_ms is not None else None,
             "latency_correlation": None if self.latency is None else float(self.latency.correlation),
+            "corners": str(self.corners), "n_detected": int(self.n_detected), "n_rejected": int(self.n_rejected),
+            "detection_rms_px": None if self.detection_rms_px is None else float(self.detection_rms_px),
+            "detection_max_px": None if self.detection_max_px is None else float(self.detection_max_px),
+            "sweep_corners": self.sweep_corners, "n_sweep_frames": int(self.n_sweep_frames),
         }
 
 
@@ -269,6 +318,76 @@ def _solve_pnp(camera: CameraModel, obj: np.ndarray, img: np.ndarray) -> np.ndar
     return make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
 
+def _orient_grid(gray: np.ndarray, corners: np.ndarray, cols: int, rows: int) -> np.ndarray:
+    """Put a detected (cols x rows) corner grid into the order of `chessboard_object_points`, without truth.
+
+    1. Handedness: seen from its front, the board's x (along a row) and y (down the columns) appear like
+       the image's u and v (the board's z points away from the camera), so the 2-D cross product of the
+       mean row step and the mean column step is positive; if not, the rows are reversed.
+    2. The remaining 180 deg ambiguity: square (i, j) between corners (i, j) and (i + 1, j + 1) is black
+       for i + j even (`render.chessboard`); with cols + rows odd a half turn swaps the two colours, so
+       the grid is turned when the square centres' brightness anti-correlates with that parity.
+    """
+    g = corners.reshape(rows, cols, 2)
+    ex = np.mean(np.diff(g, axis=1), axis=(0, 1))
+    ey = np.mean(np.diff(g, axis=0), axis=(0, 1))
+    if ex[0] * ey[1] - ex[1] * ey[0] < 0:
+        g = g[::-1]
+    centres = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])  # (rows - 1, cols - 1, 2)
+    smooth = cv2.blur(gray.astype(np.float32), (3, 3))
+    h, w = gray.shape
+    u = np.clip(np.rint(centres[..., 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(centres[..., 1]).astype(int), 0, h - 1)
+    level = smooth[v, u]
+    jj, ii = np.mgrid[0:rows - 1, 0:cols - 1]
+    white = np.where((ii + jj) % 2 == 1, 1.0, -1.0)
+    if float(np.sum((level - level.mean()) * white)) < 0:
+        g = g[::-1, ::-1]
+    return np.ascontiguousarray(g.reshape(-1, 2))
+
+
+def detect_board_corners(image, board=BOARD_CORNERS, *, half_window: int = 3, fast_check: bool = False,
+                         sector_based: bool = True):
+    """Detect the calibration board's inner corners in an image, in the order of `chessboard_object_points`.
+
+    `cv2.findChessboardCorners` (adaptive threshold), else `cv2.findChessboardCornersSB`, then
+    `cv2.cornerSubPix` with a (2 half_window + 1)^2 window (3: 7 x 7 px; the calibration views' squares are
+    ~5-15 px at 256 x 256, and 5 x 5 gave noisier corners, 11 x 11 biased ones); the grid's order is fixed from its geometry and the squares'
+    colours (`_orient_grid`), so a detector's flipped or turned order is undone without the truth.
+
+    Args:
+        image: (H, W) uint8 grey (or (H, W, 3) BGR) image.
+        board: (cols, rows) inner corners, cols != rows and cols + rows odd.
+        half_window: cornerSubPix half window, px.
+        fast_check: cv2.CALIB_CB_FAST_CHECK (rejects board-less frames quickly; for video).
+        sector_based: fall back on `cv2.findChessboardCornersSB` (~50 ms a miss at 256 x 256).
+
+    Returns:
+        (cols * rows, 2) float64 corners, px, or None when the board is not found.
+
+    Raises:
+        ValueError: a board whose colours cannot fix the order (cols == rows or cols + rows even).
+    """
+    cols, rows = (int(c) for c in board)
+    if cols == rows or (cols + rows) % 2 == 0:
+        raise ValueError(f"board: need cols != rows and cols + rows odd to fix the corner order, got {board!r}")
+    gray = np.asarray(image)
+    if gray.ndim == 3:
+        gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+    if gray.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8, got {gray.dtype}")
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_FAST_CHECK if fast_check else 0)
+    found, c = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
+    if not found and sector_based:
+        found, c = cv2.findChessboardCornersSB(gray, (cols, rows), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not found:
+        return None
+    hw = int(half_window)
+    c = cv2.cornerSubPix(gray, np.asarray(c, dtype=np.float32).reshape(-1, 1, 2), (hw, hw), (-1, -1),
+                         (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
+    return _orient_grid(gray, np.asarray(c, dtype=np.float64).reshape(-1, 2), cols, rows)
+
+
 def _mapping_error(est: CameraModel, true: CameraModel, n: int = 33, field_stop: float = 0.97) -> tuple[float, float]:
     """(rms, max) px over the scope's circular field of view (radius `field_stop` x half the smaller side):
     each grid pixel's true ray projected through the estimated camera, vs the pixel."""
@@ -296,8 +415,18 @@ def _sweep(t_s, amplitude_mm: float, amplitude_deg: float) -> np.ndarray:
 
 def _estimate_latency(camera: CameraModel, true_camera: CameraModel, camera_from_sensor: np.ndarray,
                       tracker_from_pattern: np.ndarray, obj: np.ndarray, *, latency_s: float, noise_px: float,
-                      duration_s: float, video_hz: float, seed: int) -> TimeOffset:
-    """Temporal calibration: PnP camera motion (capture stamps) vs EM sensor motion (arrival stamps)."""
+                      duration_s: float, video_hz: float, seed: int, corners: str = "detected",
+                      render_options: dict | None = None) -> tuple[TimeOffset, int]:
+    """Temporal calibration: PnP camera motion (capture stamps) vs EM sensor motion (arrival stamps).
+
+    `corners="detected"`: every video frame is rendered (`SWEEP_RENDER`, or `render_options`) and the
+    board detected as in the static views but without the slower sector-based fallback; frames without a
+    full board are dropped. `"projected"`: the visible corners projected through the true lens plus `noise_px` noise
+    (partial views of 12 corners or more kept, as a ChArUco board would allow).
+
+    Returns:
+        (the TimeOffset, the number of video frames used).
+    """
     base = _look_at(obj.mean(axis=0) + np.array([0.0, 0.0, -13.0]), obj.mean(axis=0), 0.3)
 
     def pattern_from_camera(t_s) -> np.ndarray:
@@ -306,18 +435,29 @@ def _estimate_latency(camera: CameraModel, true_camera: CameraModel, camera_from
         return base @ delta
 
     rng = np.random.default_rng(seed + 17)
+    opts = {**SWEEP_RENDER, **(render_options or {})}
     t_video = np.arange(int(duration_s * video_hz)) / video_hz
     ref_t, ref_p = [], []
-    for t, pfc in zip(t_video, pattern_from_camera(t_video)):
-        pc = transform_points(invert_transform(pfc), obj)
-        vis = _visible(true_camera, pc, 2.0)
-        if vis.sum() < 12:  # too few corners seen (a ChArUco board tolerates partial views)
-            continue
-        img = true_camera.project(pc[vis], distort=True) + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
+    for k, (t, pfc) in enumerate(zip(t_video, pattern_from_camera(t_video))):
+        cfp = invert_transform(pfc)
+        if corners == "detected":
+            img = render_chessboard(true_camera, cfp, corners=BOARD_CORNERS, square_mm=BOARD_SQUARE_MM,
+                                    seed=seed * 100003 + 50021 + k, **opts)
+            found = detect_board_corners(img, sector_based=False)
+            if found is None:
+                continue
+            pts_obj, pts_img = obj, found
+        else:
+            pc = transform_points(cfp, obj)
+            vis = _visible(true_camera, pc, 2.0)
+            if vis.sum() < 12:  # too few corners seen (a ChArUco board tolerates partial views)
+                continue
+            pts_obj = obj[vis]
+            pts_img = true_camera.project(pc[vis], distort=True) + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
         ref_t.append(t)
-        ref_p.append(invert_transform(_solve_pnp(camera, obj[vis], img)))
+        ref_p.append(invert_transform(_solve_pnp(camera, pts_obj, pts_img)))
     if len(ref_t) < 16:
-        raise CalibrationError(f"temporal calibration: only {len(ref_t)} video frames see the board")
+        raise CalibrationError(f"temporal calibration: only {len(ref_t)} of {len(t_video)} video frames see the board")
     em = SimulatedEMTracker(lambda t: tracker_from_pattern @ pattern_from_camera(t)[0],
                             tools={_SCOPE: EMToolSpec(SensorCoils.six_dof(), camera_from_sensor)},
                             latency_s=latency_s, duration_s=duration_s - 0.05, seed=seed + 29, t0_ns=0)
@@ -330,21 +470,24 @@ def _estimate_latency(camera: CameraModel, true_camera: CameraModel, camera_from
     # angular speed only: camera and sensor are one rigid body, so they turn alike, while their
     # translational speeds differ by the lever arm of the sensor's offset
     return estimate_time_offset(np.asarray(ref_t), np.stack(ref_p), np.asarray(em_t), np.stack(em_p),
-                                max_offset_s=0.4, use_translation=False)
+                                max_offset_s=0.4, use_translation=False), len(ref_t)
 
 
 def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s: float = 0.25, seed: int = 0,
                     flags: int = 0, calibration_size=(256, 256), tracker_latency_s: float = AURORA_LIKE_LATENCY_S,
                     temporal: bool = True, sweep_s: float = 6.0, video_hz: float = 30.0,
-                    tracker_from_world=None) -> ScopeCalibrationResult:
+                    tracker_from_world=None, corners: str = "detected", render_options: dict | None = None,
+                    sweep_corners: str | None = None) -> ScopeCalibrationResult:
     """Calibrate the twin's scope: intrinsics, hand-eye and EM latency (module docstring, step 1).
 
     Args:
         scene: a TwinScene (its `camera` and `endoscope.sensor_from_camera` are the truth).
-        n_views: board views (>= 3; static views, as in the thesis).
-        noise_px: std of the Gaussian noise on every detected corner coordinate, px (at `calibration_size`).
+        n_views: board poses shown (>= 3; static views, as in the thesis); views whose board is not
+            detected are skipped (logged).
+        noise_px: std of the Gaussian noise on every projected corner coordinate, px (at
+            `calibration_size`; `corners="projected"` only).
         dwell_s: how long the scope is held still per view (EM samples averaged), s.
-        seed: seed of the views, pixel noise and EM noise.
+        seed: seed of the views, image (or pixel) noise and EM noise.
         flags: cv2.CALIB_* flags of the intrinsic calibration (0: the full k1 k2 p1 p2 k3 model).
         calibration_size: (w, h) the calibration images are taken at, px (the scope's native 256 x 256 of
             DESIGN.md section 4; None: the scene's size); the result is scaled to the scene's size.
@@ -352,13 +495,24 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
         temporal: run the temporal calibration sweep.
         sweep_s, video_hz: length of the sweep, s, and its video rate, Hz.
         tracker_from_world: patient / board placement in the tracker (default `DEFAULT_TRACKER_FROM_WORLD`).
+        corners: "detected" (render each view through the true lens and detect its corners: what a user's
+            images give) or "projected" (project the corners through the true lens, add `noise_px`).
+        render_options: `render_chessboard` keyword arguments over `BOARD_RENDER` (static views) and
+            `SWEEP_RENDER` (the sweep).
+        sweep_corners: the temporal sweep's corners, "detected" or "projected" (None: as `corners`).
 
     Returns:
         ScopeCalibrationResult; `camera` is at the scene's image size, errors are scored there.
 
     Raises:
-        CalibrationError: a step failed (views, OpenCV, degenerate motion, no correlation).
+        CalibrationError: a step failed (views, fewer than 3 detected boards, OpenCV, degenerate motion,
+            no correlation).
+        ValueError: an unknown `corners` / `sweep_corners`.
     """
+    sweep_corners = corners if sweep_corners is None else sweep_corners
+    for name, mode in (("corners", corners), ("sweep_corners", sweep_corners)):
+        if mode not in ("detected", "projected"):
+            raise ValueError(f"{name}: expected 'detected' or 'projected', got {mode!r}")
     true_cam: CameraModel = scene.camera
     size = tuple(true_cam.image_size) if calibration_size is None else tuple(int(v) for v in calibration_size)
     true_native = true_cam if size == tuple(true_cam.image_size) else true_cam.scaled(size)
@@ -367,23 +521,56 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
     rng = np.random.default_rng(seed)
     obj = chessboard_object_points(*BOARD_CORNERS, BOARD_SQUARE_MM)
     views = board_views(true_native, n_views, seed=seed)
-    image_points = [true_native.project(transform_points(v, obj), distort=True)
-                    + rng.normal(0.0, noise_px, (len(obj), 2)) for v in views]
+    truth_px = [true_native.project(transform_points(v, obj), distort=True) for v in views]
+    if corners == "projected":
+        image_points = [p + rng.normal(0.0, noise_px, (len(obj), 2)) for p in truth_px]
+        used = list(range(len(views)))
+    else:
+        opts = {**BOARD_RENDER, **(render_options or {})}
+        image_points, used = [], []
+        for k, v in enumerate(views):
+            img = render_chessboard(true_native, v, corners=BOARD_CORNERS, square_mm=BOARD_SQUARE_MM,
+                                    seed=seed * 100003 + k, **opts)
+            found = detect_board_corners(img)
+            if found is None:
+                logger.warning("scope calibration: no board detected in view %d of %d, skipped", k, len(views))
+                continue
+            image_points.append(found)
+            used.append(k)
+        if len(used) < 3:
+            raise CalibrationError(f"corners: the board was detected in only {len(used)} of {len(views)} views; "
+                                   "need at least 3")
+    n_found = len(used)
     calib = calibrate_from_correspondences(image_points, obj, size, flags=flags)
+    if corners == "detected":
+        # a user's outlier check, no truth: a view with a corner far off the fitted model (a detector that
+        # snapped onto the wrong junction) is dropped and the lens fitted again
+        res_px = [np.linalg.norm(calib.camera.project(transform_points(t, obj)) - p, axis=1).max()
+                  for t, p in zip(calib.camera_from_pattern, image_points)]
+        bar = max(1.0, 4.0 * float(calib.rms_px))
+        keep = [i for i, r in enumerate(res_px) if r <= bar]
+        if len(keep) < len(used) and len(keep) >= 3:
+            for i in sorted(set(range(len(used))) - set(keep)):
+                logger.warning("scope calibration: view %d has a corner %.2f px off the fit (> %.2f px), dropped",
+                               used[i], res_px[i], bar)
+            image_points, used = [image_points[i] for i in keep], [used[i] for i in keep]
+            calib = calibrate_from_correspondences(image_points, obj, size, flags=flags)
+    det_err = np.concatenate([np.linalg.norm(p - truth_px[k], axis=1) for p, k in zip(image_points, used)])
     native = calib.camera
     cam = native if size == tuple(true_cam.image_size) else native.scaled(true_cam.image_size)
     # hand-eye: the board fixed in the tracker, the scope held still at each view
     tracker_from_pattern = _tracker_from_world(tracker_from_world) @ _BOARD_WORLD
     tracker_from_camera = tracker_from_pattern @ invert_transform(views)
-    a = _em_dwell_poses(tracker_from_camera, camera_from_sensor, dwell_s, seed + 1)
+    a = _em_dwell_poses(tracker_from_camera, camera_from_sensor, dwell_s, seed + 1)[used]
     b = np.stack([_solve_pnp(native, obj, img) for img in image_points])
     he = calibrate_handeye(a, b, method="refined")
     ang, dist = relative_error(he.sensor_from_camera, x_true)
-    offset = None
+    offset, n_sweep = None, 0
     if temporal:
-        offset = _estimate_latency(native, true_native, camera_from_sensor, tracker_from_pattern, obj,
-                                   latency_s=tracker_latency_s, noise_px=noise_px, duration_s=sweep_s,
-                                   video_hz=video_hz, seed=seed)
+        offset, n_sweep = _estimate_latency(native, true_native, camera_from_sensor, tracker_from_pattern, obj,
+                                            latency_s=tracker_latency_s, noise_px=noise_px, duration_s=sweep_s,
+                                            video_hz=video_hz, seed=seed, corners=sweep_corners,
+                                            render_options=render_options)
     res = ScopeCalibrationResult(
         camera=cam, true_camera=true_cam, calibration=calib, handeye=he,
         sensor_from_camera=np.asarray(he.sensor_from_camera), true_sensor_from_camera=x_true,
@@ -394,9 +581,13 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
         handeye_rotation_error_deg=float(np.degrees(ang)), handeye_translation_error_mm=float(dist),
         latency=offset, latency_estimate_s=None if offset is None else float(-offset.offset_s),
         true_latency_s=float(tracker_latency_s), noise_px=float(noise_px), n_views=int(n_views),
-        calibration_size=size, image_points=image_points,
+        calibration_size=size, image_points=image_points, corners=corners, n_detected=n_found,
+        n_rejected=n_found - len(used),
+        detection_rms_px=float(np.sqrt(np.mean(det_err**2))), detection_max_px=float(np.max(det_err)),
+        sweep_corners=sweep_corners if temporal else None, n_sweep_frames=int(n_sweep),
     )
-    logger.info("scope calibration: RMS %.3f px, f err %.3f px, hand-eye %.3f deg / %.3f mm, latency %s ms",
+    logger.info("scope calibration (%s corners, %d of %d views, %.3f px from the truth): RMS %.3f px, f err %.3f px, "
+                "hand-eye %.3f deg / %.3f mm, latency %s ms", corners, len(used), len(views), res.detection_rms_px,
                 calib.rms_px, res.focal_error_px, res.handeye_rotation_error_deg, res.handeye_translation_error_mm,
                 None if offset is None else f"{1e3 * res.latency_estimate_s:.1f}")
     return res
@@ -572,6 +763,100 @@ def register_phantom(anatomy, tip_in_sensor_mm, *, true_tip_in_sensor_mm=STYLUS_
     return res
 
 
+@dataclass(frozen=True, eq=False)
+class RepeatedRegistrationResult:
+    """K repeated fiducial acquisitions and registrations of the phantom: measured vs predicted RMS TRE.
+
+    Fitzpatrick's eq. 2.22 gives sqrt(<TRE^2>), an expectation over registrations; one registration's TRE is
+    a single draw from that distribution. Here both sides are RMS values over the same K acquisitions.
+
+    Attributes:
+        target_names: (M,) names of the targets (structure centroids).
+        seeds: (K,) `register_phantom` seeds of the trials.
+        tre_mm: (K, M) measured TRE of each trial at each target, mm.
+        fre_mm: (K,) FRE of each trial, mm.
+        predicted_by_trial_mm: (K, M) each trial's own prediction (FLE from its FRE), mm.
+        tre_rms_measured_mm: (M,) sqrt(mean_k TRE_k^2) per target, mm.
+        tre_rms_predicted_mm: (M,) eq. 2.22 per target with the FLE of the pooled FRE, mm.
+        fle_pooled_mm: `estimate_fle(sqrt(mean_k FRE_k^2), N)`, mm.
+        n_fiducials: N.
+    """
+
+    target_names: tuple
+    seeds: tuple
+    tre_mm: np.ndarray
+    fre_mm: np.ndarray
+    predicted_by_trial_mm: np.ndarray
+    tre_rms_measured_mm: np.ndarray
+    tre_rms_predicted_mm: np.ndarray
+    fle_pooled_mm: float
+    n_fiducials: int
+
+    @property
+    def n_trials(self) -> int:
+        return int(len(self.seeds))
+
+    @property
+    def ratio(self) -> np.ndarray:
+        """(M,) measured / predicted RMS TRE per target (1: the prediction holds)."""
+        return self.tre_rms_measured_mm / self.tre_rms_predicted_mm
+
+    def to_dict(self) -> dict:
+        names = list(self.target_names)
+        return {
+            "n_trials": self.n_trials, "seeds": [int(v) for v in self.seeds], "targets": names,
+            "n_fiducials": int(self.n_fiducials), "fle_pooled_mm": float(self.fle_pooled_mm),
+            "fre_rms_mm": float(np.sqrt(np.mean(self.fre_mm**2))),
+            "tre_rms_measured_by_target_mm": {n: float(v) for n, v in zip(names, self.tre_rms_measured_mm)},
+            "tre_rms_predicted_by_target_mm": {n: float(v) for n, v in zip(names, self.tre_rms_predicted_mm)},
+            "tre_rms_measured_mm": float(np.sqrt(np.mean(self.tre_rms_measured_mm**2))),
+            "tre_rms_predicted_mm": float(np.sqrt(np.mean(self.tre_rms_predicted_mm**2))),
+            "tre_mm": self.tre_mm.tolist(), "fre_mm": self.fre_mm.tolist(),
+        }
+
+
+def repeat_registration(anatomy, tip_in_sensor_mm, *, n_trials: int = 20, seed: int = 0,
+                        **register_options) -> RepeatedRegistrationResult:
+    """Repeat the fiducial acquisition and registration K times (`register_phantom`, seeds seed .. seed + K - 1).
+
+    Each trial touches the landmarks anew (touch error, stylus orientations and EM noise from its seed) with
+    the same calibrated stylus `tip_in_sensor_mm` (a pivot-calibration error is a bias shared by all trials,
+    as it would be in the operating room). About 0.5 s a trial on one CPU core (the EM stream is simulated).
+
+    Args:
+        anatomy: the Anatomy (landmarks, structures; model frame, mm).
+        tip_in_sensor_mm: (3,) the estimated stylus tip, sensor frame, mm.
+        n_trials: K >= 2.
+        seed: the first trial's seed.
+        **register_options: further `register_phantom` keyword arguments (touch_error_mm, dwell_s, ...).
+
+    Raises:
+        ValueError: n_trials < 2.
+        RegistrationError: a trial's dwells do not match the landmarks.
+    """
+    k = int(n_trials)
+    if k != n_trials or k < 2:
+        raise ValueError(f"n_trials: expected an integer >= 2, got {n_trials!r}")
+    seeds = tuple(int(seed) + i for i in range(k))
+    runs = [register_phantom(anatomy, tip_in_sensor_mm, seed=s, **register_options) for s in seeds]
+    names = runs[0].target_names
+    _, landmarks = anatomy.landmark_array()
+    targets_model = np.stack([np.asarray(anatomy.structures[n].centroid, dtype=np.float64) for n in names])
+    tre = np.array([r.report.tre_mm for r in runs], dtype=np.float64)
+    fre_mm = np.array([r.report.fre_mm for r in runs], dtype=np.float64)
+    fle = estimate_fle(float(np.sqrt(np.mean(fre_mm**2))), len(landmarks))
+    res = RepeatedRegistrationResult(
+        target_names=tuple(names), seeds=seeds, tre_mm=tre, fre_mm=fre_mm,
+        predicted_by_trial_mm=np.array([r.report.predicted_tre_mm for r in runs], dtype=np.float64),
+        tre_rms_measured_mm=np.sqrt(np.mean(tre**2, axis=0)),
+        tre_rms_predicted_mm=np.asarray(predicted_tre(landmarks, targets_model, fle), dtype=np.float64),
+        fle_pooled_mm=float(fle), n_fiducials=int(len(landmarks)))
+    logger.info("repeated registration (%d trials): RMS TRE measured / predicted per target %s", k,
+                ", ".join(f"{n} {a:.2f}/{b:.2f}" for n, a, b in zip(names, res.tre_rms_measured_mm,
+                                                                    res.tre_rms_predicted_mm)))
+    return res
+
+
 # ---------------------------------------------------------------------- 4. the fly-through
 @dataclass(frozen=True, eq=False)
 class FlythroughResult:
@@ -591,7 +876,7 @@ class FlythroughResult:
         guidance_true_mm: (N, S) the same with the true pose, mm.
         levels: (N,) warning level per frame (estimated pose).
         pose_err_mm, pose_err_deg: (N,) estimated vs true camera pose (position mm, rotation deg).
-        latency: `LiveTwinPipeline.latency_summary()`.
+        latency: `ARPipeline.latency_summary()`.
         depth_path: the depth path used.
         image_size: (w, h).
         thresholds: (caution_mm, danger_mm).
@@ -763,13 +1048,13 @@ def _place_scripted(pipe, r, n_clicks: int) -> list:
     made = []
     for u, v in _click_pixels(r.true_depth_mm, n_clicks):
         try:
-            made.append(pipe.click(float(u), float(v), label=f"A{len(made) + 1}"))
+            made.append(pipe.place_point(float(u), float(v), label=f"A{len(made) + 1}"))
         except (DataError, FrameError) as exc:
             logger.debug("click at (%s, %s) refused: %s", u, v, exc)
     drag = _drag_pixels(r.true_depth_mm)
     if drag is not None:
         try:
-            made.append(pipe.drag(drag, label="drag"))
+            made.append(pipe.place_polyline(drag, label="drag"))
         except (DataError, FrameError) as exc:
             logger.debug("drag refused: %s", exc)
     return made
@@ -794,8 +1079,8 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
         tracker_latency_s: latency of the simulated tracker, s.
         depth_path: "fused" | "thesis" | "raw" | "oracle".
         estimator: a prebuilt DepthEstimator.
-        depth_latency_s: fixed depth inference latency on the simulated clock, s (None: the measured
-            compute time, so runs differ slightly with the machine's load; a number makes them repeatable).
+        depth_latency_s: fixed depth inference latency on the simulated clock, s (None: drawn from the measured
+            inference-time distribution, `pipeline.build.inference_latency`, so runs do not depend on the load).
         speed_mm_s, start_fraction, end_fraction, rate_hz, wobble_deg: the centreline fly-through.
         seed: tracker noise / wobble seed.
         n_clicks: number of scripted clicks (plus one drag).
@@ -804,12 +1089,13 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
         guidance_every: evaluate the guidance every k-th frame (NaN between).
         tracker_options: extra `SimulatedEMTracker` arguments (e.g. {"noise": None}).
         oracle_noise_mm: depth noise of the "oracle" path, mm.
-        on_frame: callback(LiveResult) after every frame (video writers, strips).
+        on_frame: callback(ARFrame) after every frame (video writers, strips).
         trajectory: a Trajectory to fly instead of the centreline fly-through.
     """
     from endoar.ar.guidance import GuidanceMonitor
     from endoar.ar.overlay import OverlayLayers
-    from endoar.pipeline.live import LiveTwinPipeline
+    from endoar.pipeline.build import twin_runner
+    from endoar.pipeline.clock import LatencyModel
     from endoar.twin.trajectories import centreline_flythrough
 
     t0 = time.perf_counter()
@@ -817,16 +1103,18 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
     traj = trajectory if trajectory is not None else centreline_flythrough(
         scene.anatomy, speed_mm_s=speed_mm_s, rate_hz=rate_hz, start_fraction=start_fraction,
         end_fraction=end_fraction, wobble_mm=0.4, wobble_deg=wobble_deg, seed=seed)
-    pipe = LiveTwinPipeline(scene, traj, depth_path=depth_path, estimator=estimator, seed=seed,
-                            depth_latency_s=depth_latency_s, tracker_options=tracker_options,
-                            oracle_noise_mm=oracle_noise_mm,
-                            tracker_latency_s=tracker_latency_s, latency_estimate_s=latency_estimate_s,
-                            sensor_from_camera=sensor_from_camera, world_from_tracker=world_from_tracker,
-                            camera=camera, temporal_filter=temporal_filter,
-                            # hidden (occluded / out-of-view) annotation parts are not drawn: beside the lens, far
-                            # outside its field of view, the distortion polynomial sends a point to ~1e9 px, which
-                            # the overlay's label and polyline drawing cannot take (cv2 int overflow)
-                            layers=OverlayLayers(hidden_annotations=False))
+    runner = twin_runner(scene, traj, depth_path=depth_path, estimator=estimator, seed=seed,
+                         depth_latency="modelled" if depth_latency_s is None else LatencyModel.constant(depth_latency_s),
+                         tracker_options=tracker_options, oracle_noise_mm=oracle_noise_mm,
+                         tracker_latency_s=tracker_latency_s, latency_estimate_s=latency_estimate_s,
+                         compensation="estimated" if latency_estimate_s is not None else "true",
+                         sensor_from_camera=sensor_from_camera, world_from_tracker=world_from_tracker,
+                         camera=camera, temporal_filter=temporal_filter,
+                         # hidden (occluded / out-of-view) annotation parts are not drawn: beside the lens, far
+                         # outside its field of view, the distortion polynomial sends a point to ~1e9 px, which
+                         # the overlay's label and polyline drawing cannot take (cv2 int overflow)
+                         layers=OverlayLayers(hidden_annotations=False))
+    pipe = runner.pipeline
     monitor = GuidanceMonitor(scene.anatomy)
     names = monitor.names
     n = len(traj)
@@ -840,8 +1128,8 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
     anns, truths, click_frame = [], [], -1
     err_rows_mm: list[np.ndarray] = []
     err_rows_px: list[np.ndarray] = []
-    for r in pipe:
-        k = r.frame_index
+    for r in runner:
+        k = r.frame_number
         status.append(r.pose.status.value)
         true_pose = np.asarray(r.true_world_from_camera)
         if r.pose.ok:
@@ -858,7 +1146,7 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
             levels.append(levels[-1] if levels else "UNKNOWN")
         row_mm = np.full(max(len(anns), 1), np.nan)
         row_px = np.full(max(len(anns), 1), np.nan)
-        if not anns and r.pose.ok and r.depth_mm is not None and r.t_ns >= click_after_s * 1e9:
+        if not anns and r.pose.ok and r.depth_aligned and r.t_ns >= click_after_s * 1e9:
             anns = _place_scripted(pipe, r, n_clicks)
             if anns:
                 click_frame = k
