@@ -1,4 +1,5 @@
-"""The UI server over the live twin session: state, annotation placement on the wall, auth, bad input."""
+"""The UI server over the live twin session (the real chain: EM pose, calibrated; oracle depth here): state,
+annotation placement on the wall, auth, bad input."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ pytest.importorskip("httpx2", reason="starlette's TestClient needs httpx2")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from endoar.app.server import TokenAuth, create_app, is_loopback  # noqa: E402
+from endoar.geometry.transforms import invert_transform, transform_points  # noqa: E402
 
 BASE = "http://127.0.0.1:8765"  # as tests/app/conftest.py: the Host the server checks
 
@@ -22,6 +24,14 @@ def _valid_pixels(session, n, rng):
     return [(float(us[i]), float(vs[i])) for i in idx]
 
 
+def _in_true_world(session, ann) -> np.ndarray:
+    """The annotation's points as its frame's camera saw them, put into the twin's true world with that frame's
+    TRUE pose: on the airway wall when the depth was right (the EM pose and registration errors taken out)."""
+    f = next(f for f in session._history.values() if f.t_ns == ann.created_t_ns)
+    true_from_est = f.true_world_from_camera @ invert_transform(np.asarray(ann.world_from_camera))
+    return transform_points(true_from_est, np.asarray(ann.points_world))
+
+
 def test_state_endpoint(client, session):
     r = client.get("/api/state")
     assert r.status_code == 200
@@ -30,27 +40,40 @@ def test_state_endpoint(client, session):
     assert s["frame"] == session.latest().index
     assert s["image_size"] == [96, 96]
     assert s["annotations"] == []
-    assert s["pose_age_ms"] >= 0 and s["latency_ms"] > 0
+    assert s["pose_age_ms"] >= 0 and s["pose_age_label"] == "modelled"
+    assert s["latency_ms"] > 0 and s["latency_label"] == "modelled"  # the twin's simulated clock
     assert s["warnings"]["level"] in ("OK", "CAUTION", "DANGER")
     assert s["warnings"]["nearest_mm"] > 0
-    assert set(s["layers"]) == {"annotations", "structures", "path", "hud"}
-    assert s["depth_source"].startswith("oracle") and s["pose_source"].startswith("truth")  # said, not hidden
+    assert set(s["layers"]) == {"annotations", "structures", "path", "hud", "truth"}
+    assert s["layers"]["truth"] is False  # off by default
+    # what the view shows is said, not hidden: the oracle depth of this fixture, the EM pose through the calibration
+    assert s["depth_source"] == "oracle" and "oracle" in s["depth_label"]
+    assert s["pose_source"] == "em" and "EM tracker" in s["pose_label"]
+    assert s["chain"]["calibration"] == {"handeye": "given", "registration": "given", "camera": "given"}
+    assert s["chain"]["compensation"] == "estimated"
+    assert abs(s["calibration"]["latency"]["estimate_ms"] - 80.0) < 5.0
+    assert s["calibration"]["registration"]["fre_mm"] < 2.0
+    assert 0 < s["pose_error_mm"] < 3.0  # EM noise + calibration + registration: not the truth
     np.testing.assert_allclose(s["tip_world_mm"], session.latest().world_from_camera[:3, 3], atol=1e-3)
+    assert s["annotation_error_mm"] == {} and s["annotation_error_max_mm"] is None
 
 
 def test_click_lands_on_airway_wall(client, session, rng):
     for u, v in _valid_pixels(session, 5, rng):
         r = client.post("/api/annotations", json={"u": u, "v": v})
         assert r.status_code == 200, r.text
-        p = np.asarray(r.json()["annotation"]["points_world"])
+        a = r.json()["annotation"]
+        p = np.asarray(a["points_world"])
         assert p.shape == (1, 3)
-        assert float(session.anatomy.clearance_mm(p)[0]) < 0.1
+        ann = session.store.get(a["id"])
+        assert float(session.anatomy.clearance_mm(_in_true_world(session, ann))[0]) < 0.3
         # and it projects back onto the clicked pixel in the frame it was made from
-        proj = session.projected()[r.json()["annotation"]["id"]]
+        proj = session.projected()[a["id"]]
         np.testing.assert_allclose(proj["pixels_px"][0], [u, v], atol=0.05)
         assert proj["visible"] == [True]
     state = client.get("/api/state").json()
     assert len(state["annotations"]) == 5
+    assert len(state["annotation_error_mm"]) == 5 and state["annotation_error_max_mm"] < 0.5
 
 
 def test_polyline_and_delete(client, session, rng):
@@ -64,8 +87,8 @@ def test_polyline_and_delete(client, session, rng):
     a = r.json()["annotation"]
     assert a["kind"] == "polyline" and len(a["points_world"]) >= 2
     # the drag samples lie on the wall; the resampled curve between them cuts short chords
-    assert float(session.anatomy.clearance_mm(np.asarray(a["points_world"][:1]))[0]) < 0.1
-    assert float(np.max(session.anatomy.clearance_mm(np.asarray(a["points_world"])))) < 0.3
+    on_wall = session.anatomy.clearance_mm(_in_true_world(session, session.store.get(a["id"])))
+    assert float(on_wall[0]) < 0.3 and float(np.max(on_wall)) < 0.5
     assert client.delete(f"/api/annotations/{a['id']}").status_code == 200
     assert client.delete(f"/api/annotations/{a['id']}").status_code == 404
     assert client.get("/api/state").json()["annotations"] == []
@@ -74,8 +97,10 @@ def test_polyline_and_delete(client, session, rng):
 def test_layers_and_pause(client, session):
     r = client.post("/api/layers", json={"structures": False, "hud": False})
     assert r.status_code == 200
-    assert r.json()["layers"] == {"annotations": True, "structures": False, "path": True, "hud": False}
+    assert r.json()["layers"] == {"annotations": True, "structures": False, "path": True, "hud": False,
+                                  "truth": False}
     assert session.layers.structures is False and session.layers.target is False
+    assert session.runner.pipeline.layers.structures is False  # the chain draws with them
     client.post("/api/layers", json={"structures": True, "hud": True})
     assert client.post("/api/pause", json={"paused": True}).json() == {"paused": True}
     i0 = session.latest().trajectory_index
@@ -84,6 +109,35 @@ def test_layers_and_pause(client, session):
     client.post("/api/pause", json={"paused": False})
     session.step()
     assert session.latest().trajectory_index == (i0 + 1) % len(session.poses)
+
+
+def test_truth_layer_drawn_beside_the_annotation(client, session):
+    f = session.latest()
+    vs, us = np.nonzero(np.isfinite(f.depth_mm))
+    k = int(np.argmin(np.hypot(us - 48, vs - 48)))
+    r = client.post("/api/annotations", json={"u": float(us[k]), "v": float(vs[k]), "frame": f.index})
+    assert r.status_code == 200, r.text
+    aid = r.json()["annotation"]["id"]
+    plain = session.latest()
+    assert client.post("/api/layers", json={"truth": True}).json()["layers"]["truth"] is True
+    try:
+        shown = session.latest()
+        assert shown.index > plain.index and shown.layers["truth"]
+        import cv2
+
+        def rgb(frame):
+            return cv2.cvtColor(cv2.imdecode(np.frombuffer(frame.encoded, np.uint8), cv2.IMREAD_COLOR),
+                                cv2.COLOR_BGR2RGB).astype(int)
+
+        changed = np.any(rgb(shown) != rgb(plain), axis=2)
+        green = (rgb(shown)[..., 1] > 200) & (rgb(shown)[..., 0] < 80) & (rgb(shown)[..., 2] < 80)
+        st = client.get("/api/state").json()
+        tu, tv = st["truth_projected"][aid]["pixels_px"][0]
+        ys, xs = np.nonzero(changed & green)
+        assert len(xs) and np.max(np.hypot(xs - tu, ys - tv)) < 8, "the truth ring is not around the true point"
+        assert st["annotation_error_mm"][aid] is not None and st["annotation_error_mm"][aid] < 0.5
+    finally:
+        session.set_layers(truth=False)
 
 
 def test_bad_input(client, session):
@@ -96,8 +150,12 @@ def test_bad_input(client, session):
     r = client.post("/api/annotations", json={"u": 500.0, "v": 3.0})
     assert r.status_code == 400 and "u in" in r.json()["detail"]
     f = session.latest()
-    bad = np.argwhere(~np.isfinite(f.depth_mm))
-    if len(bad):  # a pixel that sees no surface in range has no depth: refused, nothing stored
+    # a pixel that sees no surface in range, nor do its neighbours (the chain takes the median depth of the 5 x 5
+    # pixels around a click), has no depth: refused, nothing stored
+    invalid = ~np.isfinite(np.pad(f.depth_mm, 2, constant_values=np.nan))
+    none_near = np.lib.stride_tricks.sliding_window_view(invalid, (5, 5)).all(axis=(2, 3))
+    bad = np.argwhere(none_near)
+    if len(bad):
         v, u = bad[0]
         r = client.post("/api/annotations", json={"u": float(u), "v": float(v)})
         assert r.status_code == 400 and "depth" in r.json()["detail"]
@@ -119,6 +177,7 @@ def test_websocket_pushes_latest_frame(client, session):
         m = ws.receive_json()
     assert m["type"] == "frame" and m["frame"] == session.latest().index
     assert m["state"]["status"] == "OK" and len(m["data"]) > 100
+    assert m["state"]["depth_source"] == "oracle" and m["state"]["pose_source"] == "em"
 
 
 # ---------------------------------------------------------------------- access token

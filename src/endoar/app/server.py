@@ -3,14 +3,19 @@
 Endpoints (JSON unless said otherwise):
 
 - ``GET /``: the page (static/index.html); ``/static/*``: its script and style sheet.
-- ``GET /api/state``: annotations, tracking status, pose age, latency, fps, warnings, layers, limits.
+- ``GET /api/state``: annotations, tracking status, pose age, latency, fps, warnings, layers, limits; what the
+  chain runs on (``depth_source`` e.g. "fused", ``pose_source`` "em", ``depth_label``, ``pose_label``,
+  ``chain``, ``calibration``; latencies and pose ages labelled, ``latency_label`` "modelled" on the twin) and
+  the twin's truth (``annotation_error_mm`` per annotation, ``annotation_error_max_mm``, ``truth_projected``,
+  ``pose_error_mm``, ``true_tip_world_mm``) - `LiveSession.state`.
 - ``GET /api/annotations``: every annotation in full (with its drag samples and source pose).
 - ``POST /api/annotations``: ``{"u": .., "v": .., "frame": n?, "label": ""?}`` places a point,
   ``{"points": [[u, v], ...], "frames": [n, ...]?}`` a polyline (raw image pixels); 400 where the
   pixel has no depth, 422 for malformed bodies or more drag samples than allowed, 409 when the session
   holds the most annotations / points it keeps.
 - ``DELETE /api/annotations/{id}``: 404 when unknown.
-- ``POST /api/layers``: ``{"annotations": bool, "structures": bool, "path": bool, "hud": bool}`` (any subset).
+- ``POST /api/layers``: ``{"annotations": bool, "structures": bool, "path": bool, "hud": bool, "truth": bool}``
+  (any subset; "truth": the twin's ground truth of each annotation drawn beside endoar's, off by default).
 - ``POST /api/pause`` ``{"paused": bool}``.
 - ``GET /api/triplanar/{axial|coronal|sagittal}.png``: slices through the tip (cached ~1 s).
 - ``GET /api/frame.jpg``: the latest augmented frame (its own MIME type).
@@ -341,6 +346,7 @@ class LayersBody(BaseModel):
     structures: Optional[bool] = None
     path: Optional[bool] = None
     hud: Optional[bool] = None
+    truth: Optional[bool] = None
 
 
 class PauseBody(BaseModel):

@@ -1,4 +1,5 @@
-"""`endoar serve`: the live AR browser UI on the digital twin (FastAPI + uvicorn, imported lazily).
+"""`endoar serve`: the live AR browser UI on the digital twin, through the live AR chain (EM pose, network depth;
+FastAPI + uvicorn, imported lazily).
 
 The port is bound here, before the twin is built, so a busy port or a foreign address is one line on stderr and
 exit 2. The first SIGINT / SIGTERM shuts the server down: open connections get `SHUTDOWN_GRACE_S` to finish,
@@ -90,13 +91,21 @@ def serve(
     allow_host: Optional[list[str]] = typer.Option(None, "--allow-host",
                                                    help="A further host name the UI is reached by (repeatable); "
                                                         "requests naming any other Host are refused (403)."),
+    depth: str = typer.Option("fused", "--depth",
+                              help="Depth the chain uses: fused, thesis or raw (depth networks, committed weights) "
+                                   "or oracle (the twin's true depth + 0.1 mm noise; no network)."),
 ) -> None:
     """Serve the live augmented view: click to annotate, drag to draw, layer toggles, warnings, tri-planar views.
 
-    Depth is the twin's true (oracle) depth and the pose the twin's true camera pose. Only pages served by
-    this server may use it (Host and Origin checked); off loopback a token is required. Limits: request body
-    64 KiB, 500 drag samples per polyline, 500 points per polyline (1 mm spacing, coarser beyond), 200
-    annotations and 2000 points in all (docs/security.md).
+    The twin runs through the live AR chain (`endoar.pipeline.build.twin_runner`): the pose comes from a
+    simulated EM tracker (80 ms latency, Aurora-like noise) through the hand-eye, camera, phantom registration
+    and latency that the twin calibration workflow estimates at start-up (a few seconds, logged), and the
+    depth from a depth network (--depth, default fused). The page names the depth and pose it shows, and a
+    "truth" layer (off by default) draws the twin's ground truth of each annotation beside endoar's; the
+    latency and pose age are modelled (the twin's simulated clock). Only pages served by this server may use
+    it (Host and Origin checked); off loopback a token is required. Limits: request body 64 KiB, 500 drag
+    samples per polyline, 500 points per polyline (1 mm spacing, coarser beyond), 200 annotations and 2000
+    points in all (docs/security.md).
     """
     from endoar.cli.twin import parse_size
 
@@ -109,6 +118,8 @@ def serve(
         raise UserError(f"endoar serve needs fastapi and uvicorn ({exc}); pip install fastapi uvicorn websockets") from None
     if scene not in ("nasal", "iladder"):
         raise UserError(f"--scene: expected nasal or iladder, got {scene!r}")
+    if depth not in ("fused", "thesis", "raw", "oracle"):
+        raise UserError(f"--depth: expected fused, thesis, raw or oracle, got {depth!r}")
     if image_format not in ("jpeg", "png"):
         raise UserError(f"--format: expected jpeg or png, got {image_format!r}")
     if not 0 <= port <= 65535:
@@ -132,12 +143,24 @@ def serve(
     try:
         port = sock.getsockname()[1]
         what = f"plan {plan}" if plan is not None else f"{scene} twin"
-        typer.echo(f"endoar serve: preparing the {what} ({w}x{h}) ...", err=True)
+        typer.echo(f"endoar serve: preparing the {what} ({w}x{h}, {depth} depth, EM pose; calibrating the twin) "
+                   "...", err=True)
         try:
-            session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan)
+            session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan,
+                                  depth=depth)
         except DataError as exc:
-            raise UserError(f"--plan: {exc}") from None
+            text = str(exc)
+            option = "--depth" if text.startswith("depth") else "--plan" if plan is not None else "--scene"
+            raise UserError(f"{option}: {text}") from None
         try:
+            c = session.calibration.summary
+            lat, reg = c["latency"], c["registration"]
+            typer.echo(f"endoar serve: twin calibration ({session.calibration.seconds:.1f} s): hand-eye error "
+                       f"{c['handeye']['rotation_error_deg']:.2f} deg / {c['handeye']['translation_error_mm']:.2f} mm, "
+                       f"latency {'estimated %.1f ms' % lat['estimate_ms'] if lat['estimate_ms'] is not None else 'true'}"
+                       f" (tracker {lat['true_ms']:.0f} ms), registration "
+                       f"{'FRE %.2f mm' % reg['fre_mm'] if 'fre_mm' in reg else reg['source']}; "
+                       f"depth {depth}, pose EM", err=True)
             app = create_app(session, host=host, token=token, allowed_hosts=allow_host or ())
             config = uvicorn.Config(app, log_level="warning", timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
                                     limit_concurrency=MAX_CONNECTIONS, ws_max_size=MAX_WS_MESSAGE_BYTES,

@@ -11,7 +11,7 @@
   const MAX_DRAG_SAMPLES = 500, MIN_SAMPLE_STEP_PX = 0.5;
   const view = $("view"), sketch = $("sketch");
   const ctx = view.getContext("2d", { willReadFrequently: true }), sctx = sketch.getContext("2d");
-  let toggledAt = -1e9, shownFrame = -1, pending = null, decoding = false, lastState = null, receivedAt = 0, annIds = "";
+  let toggledAt = -1e9, shownFrame = -1, pending = null, decoding = false, lastState = null, annIds = "";
   window.endoar = { framesShown: 0, lastFrame: -1, state: null, shownState: null };
 
   function msg(text) { $("message").textContent = text || ""; }
@@ -54,7 +54,6 @@
     ws.onmessage = (ev) => {
       const m = JSON.parse(ev.data);
       if (m.type !== "frame") return;
-      receivedAt = performance.now();
       pending = m;  // a newer frame replaces one not yet shown: drop, never queue
       showNext();
     };
@@ -63,15 +62,39 @@
   // ------------------------------------------------------------------ state panel
   function fmt(x, unit, digits) { return x === null || x === undefined ? "-" : `${Number(x).toFixed(digits === undefined ? 0 : digits)} ${unit}`; }
 
+  function calibrationText(c) {
+    if (!c) return "-";
+    const he = c.handeye || {}, lat = c.latency || {}, reg = c.registration || {};
+    const parts = [`hand-eye err ${fmt(he.rotation_error_deg, "deg", 2)} / ${fmt(he.translation_error_mm, "mm", 2)}`];
+    if (lat.estimate_ms !== null && lat.estimate_ms !== undefined) parts.push(`latency est ${fmt(lat.estimate_ms, "ms", 1)} (true ${fmt(lat.true_ms, "ms")})`);
+    else parts.push(`latency: ${lat.source || "-"}`);
+    if (reg.fre_mm !== undefined) parts.push(`registration FRE ${fmt(reg.fre_mm, "mm", 2)}, TRE ${fmt(reg.tre_rms_mm, "mm", 2)}`);
+    else parts.push(`registration: ${reg.source || "-"}`);
+    return parts.join("; ");
+  }
+
   function updateState(s) {
     lastState = s; window.endoar.state = s;
-    $("m-frame").textContent = `${s.frame} (${s.trajectory_index}/${s.trajectory_length})${s.paused ? " paused" : ""}`;
+    $("m-frame").textContent = `${s.frame} (${s.trajectory_index}/${s.trajectory_length}, loop ${s.loop})${s.paused ? " paused" : ""}${s.manual ? " manual" : ""}`;
     $("m-status").textContent = s.status;
     $("status").textContent = `tracking ${s.status}`;
     $("status").className = "badge " + (s.status === "OK" ? "ok" : "bad");
-    $("m-latency").textContent = fmt(s.latency_ms, "ms", 1);
+    $("depth").textContent = `depth: ${s.depth_source}`;
+    $("depth").className = "badge " + (s.depth_source === "oracle" ? "caution" : "");
+    $("pose").textContent = `pose: ${String(s.pose_source).toUpperCase()}`;
+    $("m-pose").textContent = s.pose_label || s.pose_source;
+    const age = s.depth_age_ms === null || s.depth_age_ms === undefined ? "" : `; from a frame ${fmt(s.depth_age_ms, "ms")} earlier${s.depth_aligned ? ", warped into this one" : " (not aligned)"}`;
+    $("m-depth").textContent = `${s.depth_label || s.depth_source}${age}`;
+    $("m-age").textContent = s.pose_age_ms === null ? "-" : `${fmt(s.pose_age_ms, "ms", 1)} (${s.pose_age_label || "modelled"})`;
+    $("m-latency").textContent = s.latency_ms === null ? "-" : `${fmt(s.latency_ms, "ms", 1)} (${s.latency_label})`;
     $("m-fps").textContent = fmt(s.fps, "Hz", 1);
-    $("m-depth").textContent = s.depth_source;
+    const errs = s.annotation_error_mm || {};
+    const nErr = Object.values(errs).filter((e) => e !== null).length;
+    $("m-error").textContent = s.annotation_error_max_mm === null || s.annotation_error_max_mm === undefined ? "-"
+      : `max ${fmt(s.annotation_error_max_mm, "mm", 2)} over ${nErr} visible annotation${nErr === 1 ? "" : "s"}`;
+    $("m-pose-error").textContent = s.pose_error_mm === null || s.pose_error_mm === undefined ? "-"
+      : `${fmt(s.pose_error_mm, "mm", 2)} (scope tip, registration error included)`;
+    $("m-calibration").textContent = calibrationText(s.calibration);
     const w = s.warnings || {};
     $("m-warning").textContent = w.message || "-";
     $("warning").textContent = `${w.level}${w.nearest ? " " + w.nearest + " " + fmt(w.nearest_mm, "mm", 1) : ""}`;
@@ -82,6 +105,10 @@
     }
     const ids = s.annotations.map((a) => a.id).join(",");
     if (ids !== annIds) { annIds = ids; renderList(s.annotations); }
+    for (const li of document.querySelectorAll("#annotations li")) {
+      const e = errs[li.dataset.id], span = li.querySelector(".err");
+      if (span) span.textContent = e === null || e === undefined ? "" : `error ${Number(e).toFixed(2)} mm`;
+    }
   }
 
   function renderList(items) {
@@ -90,19 +117,13 @@
       const li = document.createElement("li"); li.dataset.id = a.id;
       const p = a.points_world[0].map((x) => x.toFixed(1)).join(", ");
       li.textContent = `${a.kind} ${a.id} [${p}] mm${a.kind === "polyline" ? ` (${a.points_world.length} pts)` : ""}`;
+      const err = document.createElement("span"); err.className = "err"; li.appendChild(err);
       const del = document.createElement("button"); del.textContent = "delete";
       del.onclick = () => api("DELETE", `/api/annotations/${a.id}`);
       li.appendChild(del); ul.appendChild(li);
     }
     $("count").textContent = String(items.length);
   }
-
-  setInterval(() => {  // pose age keeps growing between frames
-    if (!lastState || lastState.pose_age_ms === null) return;
-    const age = lastState.pose_age_ms + (performance.now() - receivedAt);
-    $("m-age").textContent = fmt(age, "ms");
-    $("m-shown").textContent = fmt(lastState.pose_age_ms, "ms");
-  }, 100);
 
   // ------------------------------------------------------------------ click / drag
   function toPixel(ev) {
