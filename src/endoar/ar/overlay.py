@@ -368,10 +368,18 @@ def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, 
 
 
 def _blend(img: np.ndarray, mask: np.ndarray, colour, alpha: float) -> None:
-    if alpha <= 0 or not np.any(mask):
+    """img = (1 - alpha) img + alpha colour where mask, in place (on the mask's bounding box only)."""
+    if alpha <= 0:
         return
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not len(rows):
+        return
+    cols = np.flatnonzero(mask.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    roi, m = img[box], mask[box]
     col = np.asarray(colour, dtype=np.float32)
-    img[mask] = np.clip((1.0 - alpha) * img[mask].astype(np.float32) + alpha * col, 0, 255).astype(np.uint8)
+    blended = np.clip((1.0 - alpha) * roi.astype(np.float32) + alpha * col, 0, 255).astype(np.uint8)
+    np.copyto(roi, blended, where=m[..., None])
 
 
 def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int) -> None:
