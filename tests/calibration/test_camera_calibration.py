@@ -232,9 +232,8 @@ def test_feature_detect_chessboard_on_rendered_view(chessboard_images):
     paths, cols, rows, square_mm, truth_px = chessboard_images
     corners = detect_chessboard(cv2.imread(str(paths[0])), cols, rows)
     assert corners is not None and corners.shape == (cols * rows, 2)
-    # corner order may be reversed (180 deg ambiguity of the detector)
-    err = min(np.abs(corners - truth_px[0]).max(), np.abs(corners[::-1] - truth_px[0]).max())
-    assert err < 0.3
+    # in the order of chessboard_object_points (the origin square is black; orient_chessboard_corners)
+    assert np.abs(corners - truth_px[0]).max() < 0.3
     assert detect_chessboard(np.full((480, 640), 128, np.uint8), cols, rows) is None
 
 
@@ -253,6 +252,18 @@ def test_feature_calibrate_chessboard_images(chessboard_images):
     # the recovered board distance matches the rendered one (first view, 330 mm)
     assert calib.camera_from_pattern[0, 2, 3] == pytest.approx(330.0, rel=0.01)
     assert calib.view_names[0].endswith("view_00.png")
+
+
+def test_feature_calibrate_chessboard_images_poses_are_in_the_board_frame(chessboard_images):
+    # every view's camera_from_pattern is the pose of chessboard_object_points' frame, rolls of 30 and 90
+    # deg included (no view turned by 180 deg, as the sector-based detector alone would give)
+    paths, cols, rows, square_mm, _ = chessboard_images
+    calib = calibrate_chessboard_images(paths, cols, rows, square_mm)
+    centre = ((cols - 1) * square_mm / 2, (rows - 1) * square_mm / 2)
+    for (ang, t), est in zip(VIEWS, calib.camera_from_pattern):
+        true = view_pose(ang, t, centre)
+        assert np.degrees(Rotation.from_matrix(est[:3, :3].T @ true[:3, :3]).magnitude()) < 0.5
+        assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < 0.01 * np.linalg.norm(true[:3, 3])
 
 
 def test_feature_calibrate_charuco_images(tmp_path):

@@ -8,12 +8,48 @@ are recomputed with endoar's own `CameraModel` (they agree with OpenCV's to roun
 RMS definitions (px): per view sqrt(mean_i |proj_i - obs_i|^2); overall sqrt(sum over all points of
 |proj - obs|^2 / total number of points), which is OpenCV's `calibrateCamera` return value.
 
+Chessboard corner order (`orient_chessboard_corners`, used by `detect_chessboard` on every detector
+path). OpenCV's detectors may return the grid in any of its symmetric orders (`findChessboardCornersSB`
+returns a 9 x 6 board turned by 180 deg, for one); that leaves the intrinsics unchanged but turns the
+board frame of every pose (PnP, hand-eye). The order is therefore fixed from the image alone, never from
+a model of the pose:
+
+- the board (pattern frame, mm) is that of `chessboard_object_points`: inner corner k at
+  `(k % cols, k // cols, 0) * square_mm`, x along a row of `cols` corners, y down a column of `rows`
+  corners, z = x cross y pointing *away* from a camera that sees the printed side;
+- the square between corners 0, 1, cols and cols + 1 (the *origin square*) is black; in general square
+  (i, j), between corners (i, j) and (i + 1, j + 1), is black when i + j is even (`render.chessboard`
+  draws this layout; the outermost square at the origin's corner of the print is then black too);
+- seen from the front with x to the right, y therefore points down and corner 0 is the top-left inner
+  corner, diagonal to a black square. On a print whose squares are coloured the other way round, the
+  same rule picks the opposite corner: still one fixed board frame in every view of that board, but
+  not the one a drawing with a white origin square would give.
+
+Two steps: (1) handedness: the summed signed area of the grid's cells must be positive in the image
+(u right, v down), otherwise the rows are reversed; (2) the half turn left after (1): with cols + rows
+odd it swaps the colour of every square, so the grid is turned when neighbouring squares' brightness
+contradicts the layout. Where the colours cannot decide:
+
+- a board with cols + rows *even* (any square board, or e.g. 8 x 6): a half turn (on a square board
+  also a quarter turn) maps the colour layout onto itself, so no image can tell corner 0 from the
+  opposite one. `orient_chessboard_corners` raises `CalibrationError`; with `strict=False` it fixes
+  the handedness only, keeps the detector's first corner and warns (`ChessboardOrderWarning`).
+  `detect_chessboard` does the same (`strict=True` by default: it refuses such a board before
+  detecting). `calibrate_chessboard_images` (`endoar calibrate camera`) accepts such boards with one
+  logged warning: the intrinsics do not depend on the order, its per-view `camera_from_pattern` may be
+  turned by 180 deg;
+- a view whose squares' brightness agrees with neither order (colour agreement, the sum of the
+  white-minus-black differences of neighbouring squares over the sum of their magnitudes, below
+  `MIN_COLOUR_AGREEMENT` in magnitude: glare, no contrast) raises `CalibrationError`;
+  `detect_chessboard` logs it and returns None (the view is skipped, never silently mis-ordered).
+
 The loaders (`load_corner_files`, `load_points`, `calibrate_*_images`) are this module's only file I/O.
 """
 
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -31,6 +67,10 @@ __all__ = [
     "calibrate_from_correspondences",
     "reprojection_rms_px",
     "chessboard_object_points",
+    "ChessboardOrderWarning",
+    "MIN_COLOUR_AGREEMENT",
+    "chessboard_order_is_fixed",
+    "orient_chessboard_corners",
     "detect_chessboard",
     "calibrate_chessboard_images",
     "charuco_board",
@@ -43,6 +83,8 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 MIN_VIEWS = 3
+#: Least |colour agreement| (see `orient_chessboard_corners`) that fixes a board's half turn.
+MIN_COLOUR_AGREEMENT = 0.5
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
@@ -210,7 +252,9 @@ def calibrate_from_correspondences(
 
 # -- chessboard ------------------------------------------------------------------------------------
 def chessboard_object_points(cols: int, rows: int, square_mm: float) -> np.ndarray:
-    """Inner-corner positions of a chessboard in its own frame, in OpenCV's detection order.
+    """Inner-corner positions of a chessboard in its own frame, in the order `detect_chessboard` returns.
+
+    Corner 0 is diagonal to the black origin square, z points away from the camera (module docstring).
 
     Args:
         cols: inner corners per row (x direction).
@@ -242,23 +286,154 @@ def _gray(image) -> np.ndarray:
     return img
 
 
-def detect_chessboard(image, cols: int, rows: int, subpix_window: int = 5):
-    """Detect the inner corners of a chessboard.
+class ChessboardOrderWarning(UserWarning):
+    """A chessboard whose corner order the squares' colours cannot fix (cols + rows even)."""
+
+
+def chessboard_order_is_fixed(cols: int, rows: int) -> bool:
+    """Whether the squares' colours fix a detected grid's order: cols + rows odd (so cols != rows)."""
+    return (int(cols) + int(rows)) % 2 == 1
+
+
+def _ambiguous_board_message(cols: int, rows: int) -> str:
+    what = "a square board" if cols == rows else "cols + rows is even"
+    return (
+        f"a {cols}x{rows} chessboard ({what}) looks the same turned by 180 deg, so its "
+        "squares' colours cannot fix which corner is first; poses from its corners (PnP, hand-eye) may be "
+        "turned about the board normal between views (intrinsics are unaffected). Use a board with "
+        "cols + rows odd, e.g. 9x6"
+    )
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear grey levels at pixel positions pts (..., 2) (pixel centres at integers, edges clamped)."""
+    flat = pts.reshape(-1, 1, 2).astype(np.float32)
+    out = cv2.remap(gray.astype(np.float32), flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(pts.shape[:-1])
+
+
+def _colour_agreement(gray: np.ndarray, grid: np.ndarray) -> float:
+    """How well neighbouring squares' brightness agrees with the layout (square (i, j) black for i + j even).
+
+    Each square's level is the mean of 5 bilinear samples (its centre and halfway from there to each of
+    its corners); for every pair of edge-adjacent squares d = level(should-be-white) - level(should-be-black).
+    Returns sum(d) / sum(|d|) in [-1, 1]: +1 every pair agrees, -1 every pair says the grid is turned
+    (a local contrast, insensitive to smooth lighting gradients); 0 when there is no contrast at all.
+    """
+    a, b, c, d = grid[:-1, :-1], grid[:-1, 1:], grid[1:, 1:], grid[1:, :-1]  # cell corners, (rows-1, cols-1, 2)
+    centre = 0.25 * (a + b + c + d)
+    pts = np.stack([centre] + [0.5 * (centre + q) for q in (a, b, c, d)], axis=-2)
+    level = _sample(gray, pts).mean(axis=-1)  # (rows - 1, cols - 1)
+    jj, ii = np.mgrid[0:level.shape[0], 0:level.shape[1]]
+    white = np.where((ii + jj) % 2 == 1, 1.0, -1.0)
+    # horizontal and vertical neighbours: (white - black) = sign * (level_a - level_b) with sign = white_a
+    diffs = np.concatenate([(white[:, :-1] * (level[:, :-1] - level[:, 1:])).ravel(),
+                            (white[:-1, :] * (level[:-1, :] - level[1:, :])).ravel()])
+    total = float(np.sum(np.abs(diffs)))
+    return float(np.sum(diffs)) / total if total > 0 else 0.0
+
+
+def orient_chessboard_corners(image, corners, pattern_size, *, strict: bool = True) -> np.ndarray:
+    """Put a detected chessboard's inner corners into the order of `chessboard_object_points`.
+
+    Only the image is used (the board's geometry in it and the colour of its squares), never a pose:
+    the module docstring gives the convention (corner 0 diagonal to the black origin square, z away
+    from the camera) and what happens when the colours are ambiguous. The corners are only reordered,
+    never moved.
+
+    Args:
+        image: (H, W) grey or (H, W, 3) BGR image the corners were detected in.
+        corners: (cols * rows, 2) float64 corners, px, a (rows, cols) grid in row-major order as OpenCV's
+            detectors return it (any of its symmetric orders; (N, 1, 2) is accepted too).
+        pattern_size: (cols, rows) inner corners per row / per column (OpenCV's patternSize).
+        strict: on a board with cols + rows even, raise (True) or fix the handedness only, keep the
+            detector's first corner and warn with `ChessboardOrderWarning` (False).
+
+    Returns:
+        (cols * rows, 2) float64 corners, px, corner k the image of object point k.
+
+    Raises:
+        CalibrationError: cols + rows even and `strict`; or the squares' colour agreement
+            (sum of white-minus-black differences of neighbouring squares over the sum of their
+            magnitudes) is below `MIN_COLOUR_AGREEMENT` in magnitude, so that neither order is clear.
+        ShapeError: `corners` is not (cols * rows, 2) finite values.
+        ValueError: `pattern_size` with fewer than 2 corners a side.
+    """
+    cols, rows = (int(n) for n in pattern_size)
+    if cols < 2 or rows < 2:
+        raise ValueError(f"pattern_size: need at least 2 inner corners each, got {tuple(pattern_size)!r}")
+    pts = np.asarray(corners, dtype=np.float64)
+    if pts.ndim == 3 and pts.shape[1] == 1:
+        pts = pts[:, 0]
+    pts = check_shape(pts, "N 2", name="corners")
+    if len(pts) != cols * rows:
+        raise ShapeError(f"corners: expected {cols * rows} corners for a {cols}x{rows} board, got {len(pts)}")
+    if not chessboard_order_is_fixed(cols, rows):
+        if strict:
+            raise CalibrationError(_ambiguous_board_message(cols, rows) + "; or pass strict=False")
+        warnings.warn(_ambiguous_board_message(cols, rows) + "; the detector's first corner is kept",
+                      ChessboardOrderWarning, stacklevel=2)
+    return _orient(_gray(image), pts, cols, rows)
+
+
+def _orient(gray: np.ndarray, pts: np.ndarray, cols: int, rows: int) -> np.ndarray:
+    """`orient_chessboard_corners` on checked input, without the strict check or the warning."""
+    g = pts.reshape(rows, cols, 2)
+    # 1. handedness: the cells' signed area (u right, v down) is positive when seen from the front
+    diag1, diag2 = g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:]
+    if float(np.sum(diag1[..., 0] * diag2[..., 1] - diag1[..., 1] * diag2[..., 0])) < 0:
+        g = g[::-1]
+    if not chessboard_order_is_fixed(cols, rows):
+        return np.ascontiguousarray(g.reshape(-1, 2))
+    # 2. the half turn: it swaps every square's colour when cols + rows is odd
+    agreement = _colour_agreement(gray, g)
+    if abs(agreement) < MIN_COLOUR_AGREEMENT:
+        raise CalibrationError(
+            f"image: the chessboard's squares do not show which corner is first (colour agreement "
+            f"{agreement:+.2f}, need |agreement| >= {MIN_COLOUR_AGREEMENT}); glare, blur or a board whose "
+            "origin square is not black?"
+        )
+    if agreement < 0:
+        g = g[::-1, ::-1]
+    return np.ascontiguousarray(g.reshape(-1, 2))
+
+
+def detect_chessboard(image, cols: int, rows: int, subpix_window: int = 5, *, strict: bool = True):
+    """Detect the inner corners of a chessboard, in the order of `chessboard_object_points`.
 
     Tries `cv2.findChessboardCornersSB` (sector-based, sub-pixel by design) first, then
-    `cv2.findChessboardCorners` refined by `cv2.cornerSubPix`.
+    `cv2.findChessboardCorners` refined by `cv2.cornerSubPix`; either way the grid's order is then
+    fixed by `orient_chessboard_corners` (corner 0 diagonal to the black origin square, board z away
+    from the camera; module docstring).
 
     Args:
         image: (H, W) or (H, W, 3) BGR image.
         cols, rows: inner corners per row / per column.
         subpix_window: half window of cornerSubPix for the fallback, px.
+        strict: a board with cols + rows even (its order cannot be fixed) raises `CalibrationError`
+            (True) or is detected with the detector's first corner and a `ChessboardOrderWarning` (False).
 
     Returns:
-        (cols * rows, 2) float64 corners, px, in the order of `chessboard_object_points`; None if
-        the board is not found.
+        (cols * rows, 2) float64 corners, px, corner k the image of object point k; None if the board is
+        not found, or found but its squares' colours do not fix the order (logged as a warning).
+
+    Raises:
+        CalibrationError: cols + rows even and `strict`.
     """
-    gray = _gray(image)
     size = (int(cols), int(rows))
+    if size[0] < 2 or size[1] < 2:
+        raise ValueError(f"cols, rows: need at least 2 inner corners each, got ({cols}, {rows})")
+    if not chessboard_order_is_fixed(*size):
+        if strict:
+            raise CalibrationError(_ambiguous_board_message(*size) + "; or pass strict=False")
+        warnings.warn(_ambiguous_board_message(*size) + "; the detector's first corner is kept",
+                      ChessboardOrderWarning, stacklevel=2)
+    return _detect_chessboard(_gray(image), size, subpix_window)
+
+
+def _detect_chessboard(gray: np.ndarray, size: tuple, subpix_window: int = 5):
+    """`detect_chessboard` on a uint8 grey image, without the strict check or the warning."""
     found, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
     if not found:
         found, corners = cv2.findChessboardCorners(
@@ -273,7 +448,11 @@ def detect_chessboard(image, cols: int, rows: int, subpix_window: int = 5):
             (-1, -1),
             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4),
         )
-    return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    try:
+        return _orient(gray, np.asarray(corners, dtype=np.float64).reshape(-1, 2), *size)
+    except CalibrationError as exc:
+        logger.warning("%dx%d chessboard found but not used: %s", size[0], size[1], exc)
+        return None
 
 
 def _read_gray(path) -> np.ndarray:
@@ -319,6 +498,11 @@ def _calibrate_detections(paths, detect, what: str, **kwargs) -> CameraCalibrati
 def calibrate_chessboard_images(paths, cols: int, rows: int, square_mm: float, flags: int = 0) -> CameraCalibration:
     """Calibrate a camera from chessboard images (views without a detected board are skipped).
 
+    Corners are detected as by `detect_chessboard`, so each view's `camera_from_pattern` is the pose of
+    the board frame of `chessboard_object_points`. A board with cols + rows even is accepted with one
+    logged warning: its intrinsics do not depend on the corner order, its per-view poses may be turned
+    by 180 deg.
+
     Args:
         paths: image files (all the same size).
         cols, rows: inner corners per row / per column.
@@ -330,9 +514,11 @@ def calibrate_chessboard_images(paths, cols: int, rows: int, square_mm: float, f
         CalibrationError: the board is found in no image or in fewer than 3.
     """
     obj = chessboard_object_points(cols, rows, square_mm)
+    if not chessboard_order_is_fixed(cols, rows):
+        logger.warning("%s; the poses keep the detector's first corner", _ambiguous_board_message(int(cols), int(rows)))
 
     def detect(gray):
-        corners = detect_chessboard(gray, cols, rows)
+        corners = _detect_chessboard(gray, (int(cols), int(rows)))
         return None if corners is None else (corners, obj)
 
     return _calibrate_detections(paths, detect, f"{cols}x{rows} chessboard", flags=flags)
