@@ -60,7 +60,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from endoar.calibration.camera import CameraCalibration, calibrate_from_correspondences, chessboard_object_points
+from endoar.calibration.camera import (CameraCalibration, calibrate_from_correspondences, chessboard_object_points,
+                                      chessboard_order_is_fixed, orient_chessboard_corners)
 from endoar.calibration.handeye import HandEyeCalibration, calibrate_handeye
 from endoar.calibration.pivot import PivotCalibration, calibrate_pivot
 from endoar.calibration.temporal import TimeOffset, estimate_time_offset
@@ -319,31 +320,9 @@ def _solve_pnp(camera: CameraModel, obj: np.ndarray, img: np.ndarray) -> np.ndar
 
 
 def _orient_grid(gray: np.ndarray, corners: np.ndarray, cols: int, rows: int) -> np.ndarray:
-    """Put a detected (cols x rows) corner grid into the order of `chessboard_object_points`, without truth.
-
-    1. Handedness: seen from its front, the board's x (along a row) and y (down the columns) appear like
-       the image's u and v (the board's z points away from the camera), so the 2-D cross product of the
-       mean row step and the mean column step is positive; if not, the rows are reversed.
-    2. The remaining 180 deg ambiguity: square (i, j) between corners (i, j) and (i + 1, j + 1) is black
-       for i + j even (`render.chessboard`); with cols + rows odd a half turn swaps the two colours, so
-       the grid is turned when the square centres' brightness anti-correlates with that parity.
-    """
-    g = corners.reshape(rows, cols, 2)
-    ex = np.mean(np.diff(g, axis=1), axis=(0, 1))
-    ey = np.mean(np.diff(g, axis=0), axis=(0, 1))
-    if ex[0] * ey[1] - ex[1] * ey[0] < 0:
-        g = g[::-1]
-    centres = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])  # (rows - 1, cols - 1, 2)
-    smooth = cv2.blur(gray.astype(np.float32), (3, 3))
-    h, w = gray.shape
-    u = np.clip(np.rint(centres[..., 0]).astype(int), 0, w - 1)
-    v = np.clip(np.rint(centres[..., 1]).astype(int), 0, h - 1)
-    level = smooth[v, u]
-    jj, ii = np.mgrid[0:rows - 1, 0:cols - 1]
-    white = np.where((ii + jj) % 2 == 1, 1.0, -1.0)
-    if float(np.sum((level - level.mean()) * white)) < 0:
-        g = g[::-1, ::-1]
-    return np.ascontiguousarray(g.reshape(-1, 2))
+    """`calibration.camera.orient_chessboard_corners` on a (cols x rows) grid (the order of
+    `chessboard_object_points`, fixed from the board's geometry and its squares' colours, never the truth)."""
+    return orient_chessboard_corners(gray, corners, (cols, rows))
 
 
 def detect_board_corners(image, board=BOARD_CORNERS, *, half_window: int = 3, fast_check: bool = False,
@@ -353,7 +332,9 @@ def detect_board_corners(image, board=BOARD_CORNERS, *, half_window: int = 3, fa
     `cv2.findChessboardCorners` (adaptive threshold), else `cv2.findChessboardCornersSB`, then
     `cv2.cornerSubPix` with a (2 half_window + 1)^2 window (3: 7 x 7 px; the calibration views' squares are
     ~5-15 px at 256 x 256, and 5 x 5 gave noisier corners, 11 x 11 biased ones); the grid's order is fixed from its geometry and the squares'
-    colours (`_orient_grid`), so a detector's flipped or turned order is undone without the truth.
+    colours (`calibration.camera.orient_chessboard_corners`, as `detect_chessboard` does), so a detector's
+    flipped or turned order is undone without the truth. Not `detect_chessboard` itself: the twin's small
+    views want the classic detector first, this window on both paths and `fast_check` for video.
 
     Args:
         image: (H, W) uint8 grey (or (H, W, 3) BGR) image.
@@ -363,13 +344,14 @@ def detect_board_corners(image, board=BOARD_CORNERS, *, half_window: int = 3, fa
         sector_based: fall back on `cv2.findChessboardCornersSB` (~50 ms a miss at 256 x 256).
 
     Returns:
-        (cols * rows, 2) float64 corners, px, or None when the board is not found.
+        (cols * rows, 2) float64 corners, px, or None when the board is not found (or found, but its
+        squares' colours do not fix the order: logged).
 
     Raises:
         ValueError: a board whose colours cannot fix the order (cols == rows or cols + rows even).
     """
     cols, rows = (int(c) for c in board)
-    if cols == rows or (cols + rows) % 2 == 0:
+    if not chessboard_order_is_fixed(cols, rows):
         raise ValueError(f"board: need cols != rows and cols + rows odd to fix the corner order, got {board!r}")
     gray = np.asarray(image)
     if gray.ndim == 3:
@@ -385,7 +367,11 @@ def detect_board_corners(image, board=BOARD_CORNERS, *, half_window: int = 3, fa
     hw = int(half_window)
     c = cv2.cornerSubPix(gray, np.asarray(c, dtype=np.float32).reshape(-1, 1, 2), (hw, hw), (-1, -1),
                          (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
-    return _orient_grid(gray, np.asarray(c, dtype=np.float64).reshape(-1, 2), cols, rows)
+    try:
+        return _orient_grid(gray, np.asarray(c, dtype=np.float64).reshape(-1, 2), cols, rows)
+    except CalibrationError as exc:
+        logger.warning("%dx%d board found but not used: %s", cols, rows, exc)
+        return None
 
 
 def _mapping_error(est: CameraModel, true: CameraModel, n: int = 33, field_stop: float = 0.97) -> tuple[float, float]:
