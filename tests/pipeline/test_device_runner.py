@@ -21,30 +21,13 @@ from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.runner import Runner
 from endoar.pipeline.sync import SyncStatus
 
-SIZE = (96, 96)
+SIZE = (96, 96)  # the conftest twin's size
 FPS = 50.0
 N_FRAMES = 30
 EM_LATENCY_S = 0.08
 VIDEO_LATENCY_NS = 100_000_000  # a frame reaches the host 100 ms after capture (thesis: 110 ms)
 TOOL = "Scope"
 WORLD_FROM_TRACKER = invert_transform(np.asarray(DEFAULT_TRACKER_FROM_WORLD))
-
-
-@pytest.fixture(scope="module")
-def scene():
-    from endoar.twin.scene import TwinScene
-
-    sc = TwinScene.nasal(seed=0, image_size=SIZE)
-    yield sc
-    sc.close()
-
-
-@pytest.fixture(scope="module")
-def traj(scene):
-    from endoar.twin.trajectories import forward_backward
-
-    # 3 mm/s at 50 Hz along the centreline and back (1.2 s); the video covers its first 0.58 s
-    return forward_backward(scene.anatomy, speed_mm_s=3.0, rate_hz=FPS, amplitude_mm=1.8, cycles=1, start_fraction=0.3)
 
 
 @pytest.fixture(scope="module")

@@ -16,24 +16,7 @@ from endoar.pipeline.clock import LatencyModel
 from endoar.streams.records import ToolPose, TrackingSample
 from endoar.pipeline.sync import SyncStatus
 
-SIZE = (96, 96)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    from endoar.twin.scene import TwinScene
-
-    sc = TwinScene.nasal(seed=0, image_size=SIZE)
-    yield sc
-    sc.close()
-
-
-@pytest.fixture(scope="module")
-def traj(scene):
-    from endoar.twin.trajectories import forward_backward
-
-    # 3 mm/s at 50 Hz, looking ahead along the centreline: 1.2 s
-    return forward_backward(scene.anatomy, speed_mm_s=3.0, rate_hz=50.0, amplitude_mm=1.8, cycles=1, start_fraction=0.3)
+SIZE = (96, 96)  # the conftest twin's size
 
 
 def _click_pixel(result) -> tuple[float, float]:
