@@ -52,6 +52,7 @@ import uvicorn  # noqa: E402
 from playwright.sync_api import sync_playwright  # noqa: E402
 
 from endoar.app.server import create_app  # noqa: E402
+from endoar.experiments.twin_workflow import smooth_wall  # noqa: E402
 from endoar.app.session import TRUTH_COLOUR, LiveSession  # noqa: E402
 from endoar.geometry.transforms import invert_transform, transform_points  # noqa: E402
 
@@ -91,15 +92,6 @@ def served():
     session.close()
 
 
-def _smooth(depth, u: int, v: int, lo: float, hi: float, r: int = 2, max_range_mm: float = 1.5) -> bool:
-    h, w = depth.shape
-    if not (r <= u < w - r and r <= v < h - r):
-        return False
-    patch = depth[v - r:v + r + 1, u - r:u + r + 1]
-    return bool(np.all(np.isfinite(patch)) and lo <= patch.min() and patch.max() <= hi
-                and patch.max() - patch.min() <= max_range_mm)
-
-
 def _pick_pixel(true_depth, lo: float, hi: float, away_from=None, min_px: float = 0.0) -> tuple[int, int]:
     """Where the surgeon clicks, scripted from the twin's view (as twin_workflow's scripted clicks): a smooth wall
     between lo and hi mm away, nearest the image centre (it stays in view while the scope advances)."""
@@ -109,7 +101,7 @@ def _pick_pixel(true_depth, lo: float, hi: float, away_from=None, min_px: float 
         for u in range(w):
             if away_from is not None and np.hypot(u - away_from[0], v - away_from[1]) < min_px:
                 continue
-            if not _smooth(true_depth, u, v, lo, hi):
+            if not smooth_wall(true_depth, u, v, lo, hi):
                 continue
             s = np.hypot(u - (w - 1) / 2, v - (h - 1) / 2)
             if s < score:

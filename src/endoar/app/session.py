@@ -17,7 +17,7 @@ runner starts from the first pose with the same `AnnotationStore`):
 
 The twin's truth is used for scoring and for the "truth" layer only: each annotation's true surface point is
 where the ray of its clicked pixel through the *true* lens meets the true surface with the *true* pose of the
-frame it was made on (`twin_workflow._true_points`). In every frame the error of an annotation is
+frame it was made on (`twin_workflow.true_points`). In every frame the error of an annotation is
 `|pixel drawn - pixel of the true point through the true camera| * z_true / f_true` (mm on the re-projected
 plane, thesis eq. 2.24, as `twin_workflow.fly_through`); the truth layer (off by default: the view shows what
 endoar would show on a patient) draws a green ring around each true point: its offset from endoar's marker is
@@ -778,7 +778,7 @@ class LiveSession:
     # ------------------------------------------------------------------ the twin's truth (scoring only)
     def _note_truth(self, ann, frames: Sequence[LiveFrame]) -> None:
         """Remember the true surface point(s) of a placed annotation (module docstring)."""
-        from endoar.experiments.twin_workflow import _true_points
+        from endoar.experiments.twin_workflow import true_points
 
         f = frames[0]
         if ann.kind.value == "polyline":  # its points seen from the frame whose pose it keeps
@@ -787,7 +787,7 @@ class LiveSession:
         if f.ar is None or f.ar.truth is None:
             return
         try:
-            pts = _true_points(ann, self.camera, self.true_camera, np.asarray(f.ar.truth.world_from_camera),
+            pts = true_points(ann, self.camera, self.true_camera, np.asarray(f.ar.truth.world_from_camera),
                                np.asarray(f.ar.truth.depth_mm))
         except Exception as exc:  # scoring must never refuse a click
             logger.warning("annotation %s: no truth (%s: %s)", ann.id, type(exc).__name__, exc)

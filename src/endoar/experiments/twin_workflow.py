@@ -105,6 +105,8 @@ __all__ = [
     "register_phantom",
     "repeat_registration",
     "fly_through",
+    "true_points",
+    "smooth_wall",
     "run_workflow",
 ]
 
@@ -952,7 +954,7 @@ def _bilinear(depth: np.ndarray, u: float, v: float) -> float:
     return float(depth[int(round(v)), int(round(u))])
 
 
-def _true_points(annotation, est_camera: CameraModel, true_camera: CameraModel, true_pose: np.ndarray,
+def true_points(annotation, est_camera: CameraModel, true_camera: CameraModel, true_pose: np.ndarray,
                  true_depth: np.ndarray) -> np.ndarray:
     """(K, 3) true surface points of an annotation's points (module docstring), world frame; NaN rows where none."""
     cam_from_world = invert_transform(np.asarray(annotation.world_from_camera))
@@ -970,7 +972,7 @@ def _true_points(annotation, est_camera: CameraModel, true_camera: CameraModel, 
     return out
 
 
-def _smooth_wall(depth: np.ndarray, u: int, v: int, lo: float, hi: float, r: int = 2,
+def smooth_wall(depth: np.ndarray, u: int, v: int, lo: float, hi: float, r: int = 2,
                  max_range_mm: float = 1.5) -> bool:
     """The twin's depth around (u, v) is valid, in [lo, hi] mm and smooth (no silhouette edge nearby)."""
     h, w = depth.shape
@@ -992,7 +994,7 @@ def _click_pixels(depth: np.ndarray, n: int, *, lo: float = 6.0, hi: float = 18.
         for u in range(step, w - step, step):
             if np.hypot(u - (w - 1) / 2, v - (h - 1) / 2) > field * min(w, h) / 2:
                 continue
-            if _smooth_wall(depth, u, v, lo, hi):
+            if smooth_wall(depth, u, v, lo, hi):
                 cand.append((float(depth[v, u]), u, v))
     picked: list[tuple[int, int]] = []
     for _, u, v in sorted(cand, reverse=True):
@@ -1017,7 +1019,7 @@ def _drag_pixels(depth: np.ndarray, *, lo: float = 5.0, hi: float = 18.0, sample
             for du, dv in ((1, 0), (0, 1)):
                 t = np.linspace(-half_px, half_px, samples)
                 us, vs = np.round(u + du * t).astype(int), np.round(v + dv * t).astype(int)
-                if not all(_smooth_wall(depth, a, b, lo, hi, r=1) for a, b in zip(us, vs)):
+                if not all(smooth_wall(depth, a, b, lo, hi, r=1) for a, b in zip(us, vs)):
                     continue
                 d = float(min(depth[b, a] for a, b in zip(us, vs)))
                 if d > best_d:
@@ -1136,7 +1138,7 @@ def fly_through(scene, sensor_from_camera, world_from_tracker, *, camera: Camera
             anns = _place_scripted(pipe, r, n_clicks)
             if anns:
                 click_frame = k
-                truths = [_true_points(a, pipe.camera, true_cam, true_pose, r.true_depth_mm) for a in anns]
+                truths = [true_points(a, pipe.camera, true_cam, true_pose, r.true_depth_mm) for a in anns]
                 row_mm, row_px = np.full(len(anns), np.nan), np.full(len(anns), np.nan)
         elif anns and r.pose.ok:
             # the projections the overlay drew this frame (with its pose, camera and depth occlusion)
