@@ -16,7 +16,8 @@ def built(tmp_path_factory):
     out = tmp_path_factory.mktemp("ar")
     report = Report("ar")
     summary = build_ar(report, out, seed=0, image_size=(64, 64), stability_trials=1, depth_path="oracle",
-                       flythrough_options={"end_fraction": 0.2, "depth_latency_s": 0.1, "guidance_every": 2})
+                       flythrough_options={"end_fraction": 0.2, "depth_latency_s": 0.1, "guidance_every": 2},
+                       tre_trials=3)  # the demo's 20 repeated registrations take ~10 s (test_ar_section_tre.py)
     report.write(out)
     return out, summary
 
@@ -24,11 +25,17 @@ def built(tmp_path_factory):
 def test_feature_ar_section_numbers(built):
     _, s = built
     assert s["ar_depth_path"] == "oracle"
-    assert 0.2 < s["ar_rms_px"] < 0.32  # sqrt(2) x 0.2 px corner noise
+    # corners detected in rendered views: ~0.1 px from the truth; the fit's residual is a little less
+    assert 0.03 < s["ar_detection_rms_px"] < 0.25 and 0.03 < s["ar_rms_px"] <= s["ar_detection_rms_px"] + 0.01
+    assert s["ar_calibration_views_used"] >= 10  # of 15 board poses
     assert s["ar_handeye_rotation_error_deg"] < 1.0 and s["ar_handeye_translation_error_mm"] < 2.0
     assert abs(s["ar_latency_estimate_ms"] - 80.0) < 10.0
     assert s["ar_pivot_tip_error_mm"] < 1.0
     assert s["ar_fre_mm"] < 2.0 and s["ar_tre_max_mm"] < 2.0 and s["ar_tre_over_2mm"] is False
+    # like with like: the measured RMS TRE over the repeated acquisitions beside the predicted RMS TRE
+    assert s["ar_tre_trials"] == 3
+    assert 0.0 < s["ar_tre_rms_measured_mm"] < 2.0 and 0.0 < s["ar_tre_rms_predicted_mm"] < 2.0
+    assert 0.0 < s["ar_tre_rms_ratio_min"] <= s["ar_tre_rms_ratio_max"] < 5.0
     assert s["ar_annotation_err_mean_mm"] < 1.0 and s["ar_annotation_err_max_mm"] < 2.5
     assert s["ar_guidance_min_mm"] > 5.0  # the centreline keeps the scope clear of the structures
     assert s["ar_capture_to_display_p50_ms"] > 100.0  # 100 ms video + the display stages
@@ -58,6 +65,14 @@ def test_feature_ar_section_files(built):
     assert ok and frame.shape == (128, 128, 3) and n >= 40  # every frame at 2x
     record = json.loads((out / "ar_workflow.json").read_text())
     assert record["workflow"]["flythrough"]["n_annotations"] >= 2
+    # the workflow's registration is the first of the repeated acquisitions (one realisation of K)
+    rep = record["repeated_registration"]
+    single = record["workflow"]["registration"]["tre_by_target_mm"]
+    np.testing.assert_allclose(rep["tre_mm"][0], [single[n] for n in rep["targets"]])
+    assert rep["n_trials"] == 3 and set(rep["tre_rms_predicted_by_target_mm"]) == set(single)
+    assert record["workflow"]["scope"]["corners"] == "detected"
+    page = (out / "report.html").read_text()
+    assert "measured RMS TRE over 3" in page and "one registration" in page
     assert np.isfinite(record["seconds"])
 
 

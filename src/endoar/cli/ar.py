@@ -47,29 +47,41 @@ def stability(
                                            "(ground-truth depth + 0.1 mm noise)."),
     trials: int = typer.Option(5, "--trials", min=1, max=50, help="Forward-backward trials (thesis: 5)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Phantom and noise seed."),
-    size: str = typer.Option("128x128", "--size", help="Image size WIDTHxHEIGHT, px (128x128: < 1 min on 2 cores)."),
-    amplitude_mm: float = typer.Option(3.0, "--amplitude", min=0.1, max=50.0, help="Forward travel per cycle, mm (at most the usable airway length, ~70 mm)."),
-    cycles: int = typer.Option(1, "--cycles", min=1, max=20, help="Forward-backward cycles per trial."),
-    no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the uncompensated-latency rerun."),
+    size: str = typer.Option("128x128", "--size", help="Image size WIDTHxHEIGHT, px (128x128: the depth nets' training size)."),
+    amplitude_mm: float = typer.Option(3.0, "--amplitude", min=0.1, max=50.0, help="Forward travel per push, mm (at most the usable airway length, ~70 mm)."),
+    cycles: Optional[int] = typer.Option(None, "--cycles", min=1, max=200, help="Trial length as this many pushes and pulls (2 x amplitude / speed each) instead of --trial-s."),
+    trial_s: Optional[float] = typer.Option(None, "--trial-s", min=0.5, max=600.0, help="Trial length, s (default 30; thesis: 30-60 s)."),
+    rate_hz: float = typer.Option(30.0, "--rate", min=5.0, max=120.0, help="Video (and sampling) rate, Hz (thesis: 50; 50 takes ~1.7x as long)."),
+    sway_mm: float = typer.Option(1.5, "--sway", min=0.0, max=5.0, help="Lateral sway across the path, mm per axis (0: along the view only)."),
+    calibration: str = typer.Option("estimated", "--calibration", help="estimated (the calibration workflow: camera, hand-eye, registration, latency) or true (the twin's truth, labelled)."),
+    no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the replayed compensations (true, naive, none)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the plots (PNG) and stability.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
-    """Virtual sphere on the airway wall, scope forward-backward at 3 mm/s sampled at 50 Hz, EM latency 80 ms.
+    """Virtual sphere on the airway wall; the scope pushed and pulled at 3 mm/s with a lateral sway, 30 Hz video
+    (thesis: 50 Hz, --rate 50), 5 trials of 30 s; the chain on the calibration workflow's estimates, EM latency
+    80 ms + 5 ms jitter compensated with the estimated latency, video 100 +- 10 ms, depth inference drawn from the
+    measured times.
 
-    JSON keys: depth_mae_mm, depth_mae_std_mm, depth_max_err_mm (|depth - true| at the sphere's pixel over
-    all depth inferences), latency_discrepancy_ms (lag of the overlay's poses behind the true motion),
-    annotation_drift_mm (largest excursion of the clicked sphere annotation on the re-projected plane,
-    eq. 2.24), annotation_rpe_mm (RMS of that error), capture_to_depth_ms, capture_to_display_ms (p50 of
-    the simulated pipeline); plus raw_* (no temporal filter), uncompensated_* (no latency
-    compensation), thesis (reference values), trials (per trial), latency_budget (per stage), plots.
+    JSON keys: depth_mae_mm, depth_mae_std_mm, depth_max_err_mm (|per-frame, unfiltered depth - true| at the
+    sphere's pixel over all depth inferences; the filtered one: filtered_depth_*), latency_discrepancy_ms (lag of
+    the overlay's poses behind the true motion, estimated compensation), annotation_drift_mm (largest excursion of
+    the clicked sphere annotation on the re-projected plane, eq. 2.24), annotation_rpe_mm (RMS of that error),
+    annotation_error_3d_mm (3-D distance annotation - sphere), capture_to_depth_ms, capture_to_display_ms (p50,
+    modelled); plus raw_* (per-frame depth, as depth_*), true_* / naive_* / uncompensated_* (the other latency
+    compensations), latency_compensation, calibration, trial_s, latency_labels (measured / modelled / estimated),
+    compensation_labels, thesis (reference values), trials (per trial), latency_budget (per stage), plots.
     """
     import json
 
     from endoar.experiments.stability import evaluate_stability, stability_figures
 
     image_size = parse_size(size, *SIZE_LIMITS)
+    if calibration not in ("estimated", "true"):
+        raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
     result = evaluate_stability(path=path.value, trials=trials, seed=seed, image_size=image_size,
-                                ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles)
+                                ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles, trial_s=trial_s,
+                                rate_hz=rate_hz, sway_mm=sway_mm, calibration=calibration)
     data = result.to_dict()
     if out is not None:
         import matplotlib.pyplot as plt
@@ -87,9 +99,11 @@ def stability(
     if as_json:
         emit(data, True)
     else:
-        keys = ("depth_mae_mm", "depth_mae_std_mm", "depth_max_err_mm", "latency_discrepancy_ms", "annotation_drift_mm",
-                "annotation_rpe_mm", "capture_to_depth_ms", "capture_to_display_ms", "raw_depth_mae_mm",
-                "uncompensated_latency_discrepancy_ms", "uncompensated_annotation_drift_mm", "seconds")
+        keys = ("depth_mae_mm", "depth_mae_std_mm", "depth_max_err_mm", "filtered_depth_mae_mm",
+                "latency_discrepancy_ms", "true_latency_discrepancy_ms", "naive_latency_discrepancy_ms",
+                "uncompensated_latency_discrepancy_ms", "annotation_drift_mm", "annotation_rpe_mm",
+                "annotation_error_3d_mm", "capture_to_depth_ms", "capture_to_display_ms", "latency_compensation",
+                "calibration", "trial_s", "seconds")
         emit({k: data.get(k) for k in keys}, False, title=f"ar stability ({path.value}, {trials} trials)")
 
 
@@ -99,7 +113,10 @@ def live(
     path: DepthPathOpt = typer.Option(DepthPathOpt.fused, "--path", help="Depth path: thesis, fused, raw or oracle."),
     duration_s: float = typer.Option(5.0, "--duration", min=0.2, max=600.0, help="Length of the centreline fly-through, s."),
     rate_hz: float = typer.Option(20.0, "--rate", min=1.0, max=120.0, help="Video frame rate of the simulated scope, Hz."),
-    size: str = typer.Option("160x160", "--size", help="Image size WIDTHxHEIGHT, px."),
+    size: str = typer.Option("160x160", "--size", help="Image size WIDTHxHEIGHT, px (the video and the overlay)."),
+    depth_size: Optional[str] = typer.Option(None, "--depth-size",
+                                             help="Depth map size WIDTHxHEIGHT, px, the network runs at (default "
+                                                  "--size); clicks and occlusion map display pixels into it."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Phantom and noise seed."),
     slicer_port: Optional[int] = typer.Option(None, "--slicer-port", min=0, max=65535,
                                               help="Serve OpenIGTLink on this port for 3D Slicer (connector type "
@@ -124,7 +141,8 @@ def live(
     capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
     meshes (STL files written); processing_ms_p50 / processing_ms_p95 (measured CPU time of the pipeline per frame
     without the twin's rendering, depth inference included on the frames that start one), peak_rss_mb (of this
-    process); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
+    process); depth_size, depth_source, pose_source ("em"), compensation, latency_label ("modelled": the simulated
+    clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
     views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
     --review.
     """
@@ -133,13 +151,16 @@ def live(
     from rich.progress import Progress
 
     from endoar.experiments.stability import follow_scripted_annotation
-    from endoar.pipeline.live import LiveTwinPipeline
+    from endoar.pipeline.build import twin_runner
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
 
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
     w, h = parse_size(size, *SIZE_LIMITS)
+    dw, dh = (w, h) if depth_size is None else parse_size(depth_size, *SIZE_LIMITS)
+    if abs(dw / dh - w / h) > 0.01 * (w / h):
+        raise UserError(f"--depth-size: {dw}x{dh} has another aspect ratio than --size {w}x{h}")
     the_plan = _load_plan(plan)
     if the_plan is not None:
         twin = _plan_twin(the_plan, seed, (w, h))
@@ -161,7 +182,7 @@ def live(
         traj = centreline_flythrough(twin.anatomy, n, rate_hz=rate_hz, start_fraction=0.15, end_fraction=0.75,
                                      seed=seed)
         if slicer_port is not None:
-            from endoar.ar.slicer_bridge import SlicerBridge
+            from endoar.pipeline.sinks import SlicerBridge
 
             bridge = SlicerBridge(slicer_port).start()
             typer.echo(f"endoar ar live: OpenIGTLink on localhost:{bridge.port} (Slicer: OpenIGTLinkIF, Client)",
@@ -171,7 +192,8 @@ def live(
 
             record.parent.mkdir(parents=True, exist_ok=True)
             recorder = McapRecorder(record, image_format="jpeg", metadata={"source": "endoar ar live"})
-        pipe = LiveTwinPipeline(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge)
+        runner = twin_runner(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge,
+                             depth_size=(dw, dh))
         start = _time.perf_counter()
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
@@ -180,24 +202,29 @@ def live(
 
             def on_result(r) -> None:
                 progress.advance(task)
-                processing_ms.append(sum(v for k, v in r.stage_ms.items() if k != "render"))
+                processing_ms.append(sum(r.stage_ms.values()))  # the twin's rendering is not a stage
                 if plan_views is not None:
                     plan_views.update(r.pose.world_from_tool, r.t_ns / 1e9, r.overlay, ok=r.pose.ok)
                 if realtime:
                     _time.sleep(max(0.0, r.t_ns / 1e9 - (_time.perf_counter() - start)))
 
-            run = follow_scripted_annotation(pipe, label="target" if annotate else None, on_result=on_result)
+            run = follow_scripted_annotation(runner, label="target" if annotate else None, on_result=on_result)
+        d = runner.describe
         data = {
-            "n_frames": len(traj), "n_not_ok": run.n_not_ok, "n_annotations": len(pipe.annotations),
+            "n_frames": len(traj), "n_not_ok": run.n_not_ok, "n_annotations": len(runner.pipeline.annotations),
             "annotation_rpe_mm": run.rpe_mm,
-            "latency": pipe.latency_summary(), "path": path.value, "image_size": [w, h],
+            "latency": {**runner.pipeline.latency_summary(), "video_latency_ms": d["video_latency"]["mean_ms"],
+                        "tracker_latency_ms": d["tracker_latency_ms"]},
+            "path": path.value, "image_size": [w, h], "depth_size": [dw, dh], "depth_source": d["depth_source"],
+            "pose_source": d["pose_source"], "compensation": d["compensation"], "latency_label": "modelled",
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
             **_processing_summary(processing_ms),
         }
-        data.update(_finish_plan_outputs(twin.anatomy, the_plan, plan_views, tip_path, review, pipe.annotations,
-                                         patient_from_tracker=None, source="endoar ar live"))
+        data.update(_finish_plan_outputs(twin.anatomy, the_plan, plan_views, tip_path, review,
+                                         runner.pipeline.annotations, patient_from_tracker=None,
+                                         source="endoar ar live"))
     finally:
         if recorder is not None:
             recorder.close()
@@ -297,14 +324,6 @@ def _finish_plan_outputs(anatomy, plan, plan_views, tip_path, review: Optional[P
 
 
 
-def _tip_path_sink(tip_path):
-    """A `build_ar_runner` sink that feeds the displayed OK tip positions to a TipPath."""
-    def write(frame) -> None:
-        view = frame.data.get("ar")
-        if view is not None and view.pose.ok:
-            tip_path.add(view.pose.world_from_tool[:3, 3])
-    return write
-
 class RunDepthOpt(str, Enum):
     fused = "fused"
     thesis = "thesis"
@@ -400,7 +419,7 @@ def run(
     from endoar.devices.video import VideoCaptureSource
     from endoar.errors import DataError, DeviceError, EndoarError
     from endoar.geometry.camera import CameraModel
-    from endoar.pipeline.ar_runner import build_ar_runner
+    from endoar.pipeline.build import device_runner, load_estimator
 
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
@@ -440,8 +459,6 @@ def run(
                             f"calibrated for {cam.width}x{cam.height} px")
         estimator = None
         if depth is not RunDepthOpt.none:
-            from endoar.pipeline.live import load_estimator
-
             try:
                 estimator = load_estimator(depth.value)
             except ImportError as exc:
@@ -450,7 +467,7 @@ def run(
             except DataError as exc:
                 raise UserError(f"--depth {depth.value}: {exc}") from None
         if slicer_port is not None:
-            from endoar.ar.slicer_bridge import SlicerBridge
+            from endoar.pipeline.sinks import SlicerBridge
 
             try:
                 bridge = SlicerBridge(slicer_port).start()
@@ -464,21 +481,23 @@ def run(
             recorder = McapRecorder(record, image_format="jpeg",
                                     metadata={"source": "endoar ar run", "video": video, "tracker": tracker,
                                               "tool": tool})
+        from endoar.pipeline.sinks import TipPathSink
+
         sinks = [plan_views] if plan_views is not None else []
         if tip_path is not None and plan_views is None:
-            sinks.append(_tip_path_sink(tip_path))
-        runner = build_ar_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
-                                 world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
-                                 overlay_scene=overlay_scene, sinks=sinks,
-                                 latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
-                                 wait_ms=latency_ms + 50.0, delay_line=True, log_every_s=0.0 if as_json else 10.0)
+            sinks.append(TipPathSink(tip_path))
+        runner = device_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
+                               world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
+                               overlay_scene=overlay_scene, sinks=sinks,
+                               latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
+                               wait_ms=latency_ms + 50.0, delay_line=True, log_every_s=0.0 if as_json else 10.0)
         start = _time.monotonic()
         deadline = None if duration_s is None else start + duration_s
         runner.start()
         try:
             while True:  # until the video ends (and its last frame went through), --duration, or Ctrl-C
-                st = runner.stats()
-                if st.sources["video"]["done"] and st.frames_processed + st.frames_dropped >= st.frames_in:
+                if (runner.source_status()["video"]["done"]
+                        and runner.frames_processed + runner.frames_dropped >= runner.frames_in):
                     break
                 if deadline is not None and _time.monotonic() >= deadline:
                     break
@@ -489,25 +508,30 @@ def run(
             runner.stop()
         seconds = _time.monotonic() - start
         s = runner.summary()
-        latency = {name: {"p50_ms": e["p50_ms"], "p95_ms": e["p95_ms"]} for name, e in s["stages"].items()}
-        latency["capture_to_output"] = s["capture_to_output"]
-        if "depth" in s["stages"]:
-            latency["depth_compute"] = {"p50_ms": s["stages"]["depth"]["compute_p50_ms"],
-                                        "p95_ms": s["stages"]["depth"]["compute_p95_ms"]}
+        stages = {k: v for k, v in s["latency"].items() if k not in ("capture_to_display", "capture_to_depth")}
+        latency = {name: {"p50_ms": e["p50_ms"], "p95_ms": e["p95_ms"]} for name, e in stages.items()}
+        if "sync" in latency:
+            latency["sync:camera"] = latency["sync"]  # the name of earlier versions
+        c2o = s["latency"]["capture_to_display"]
+        latency["capture_to_output"] = {"p50_ms": c2o["p50_ms"], "p95_ms": c2o["p95_ms"]}
+        if s["depth"] is not None:
+            latency["depth_compute"] = {"p50_ms": s["depth"]["compute_p50_ms"], "p95_ms": s["depth"]["compute_p95_ms"]}
         data = {
             "frames_in": s["frames_in"], "frames_processed": s["frames_processed"],
             "frames_dropped": s["frames_dropped"],
             "drops": {"pipeline": s["frames_dropped"], "video": int(source.dropped),
                       "tracker": int(getattr(tracker_source, "dropped", 0) or 0)},
             "not_ok_fraction": s["not_ok_fraction"], "status_counts": s["status_counts"], "latency": latency,
-            "stage_errors": {name: e["errors"] for name, e in s["stages"].items()},
+            "stage_errors": {**{name: 0 for name in stages}, **s["stage_errors"],
+                             **({"depth": s["depth"]["errors"]} if s["depth"] is not None else {})},
+            "latency_label": "measured",
             "tracking_samples": s["tracking_samples"], "seconds": seconds,
             "video": source.counters(), "depth": depth.value, "undistort": undistort,
             "record": None if record is None else str(record),
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
         }
-        data.update(_finish_plan_outputs(anatomy, the_plan, plan_views, tip_path, review, runner.annotations,
+        data.update(_finish_plan_outputs(anatomy, the_plan, plan_views, tip_path, review, runner.pipeline.annotations,
                                          patient_from_tracker=world_from_tracker, source="endoar ar run"))
     finally:
         source.close()

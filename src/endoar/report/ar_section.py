@@ -1,8 +1,9 @@
 """AR end-to-end section of the demo report: the whole surgical workflow on the digital twin.
 
 Runs `endoar.experiments.twin_workflow.run_workflow` on the seeded nasal phantom -- scope calibration (intrinsics
-from simulated chessboard views, hand-eye from EM + PnP, EM latency from a sweep), pivot calibration of
-the EM pointer, pointer-based registration of the phantom, then the live pipeline flying the scope
+from corners detected in rendered chessboard views, hand-eye from EM + PnP, EM latency from a sweep), pivot
+calibration of the EM pointer, pointer-based registration of the phantom (repeated K times, so that the
+measured RMS TRE stands beside Fitzpatrick's predicted RMS TRE), then the live pipeline flying the scope
 through the airway on those *estimates* with fused-network depth, scripted annotations and proximity
 guidance -- followed by the stability protocol of thesis 4.3.2 (`endoar.experiments.stability`). Writes the
 tables next to the thesis's figures, the plots, a strip of augmented frames, an animated GIF (shown in
@@ -27,6 +28,8 @@ SIZE = (128, 128)
 STRIP_N = 6
 GIF_EVERY = 2
 VIDEO_SCALE = 2  # the MP4 is written at 2x the pipeline's size (nearest neighbour) for viewing
+#: Repeated fiducial acquisitions for the measured RMS TRE (about 0.5 s each on one core: ~10 s in the demo).
+TRE_TRIALS = 20
 #: Thesis figures quoted beside ours (sections 2.1.3, 2.2.2, 4.2.4, 4.4.2).
 THESIS = {
     "tre_bar_mm": 2.0,
@@ -85,12 +88,12 @@ class _FrameSink:
         if self.writer is not None:
             big = cv2.resize(img, None, fx=VIDEO_SCALE, fy=VIDEO_SCALE, interpolation=cv2.INTER_NEAREST)
             self.writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
-        if self.video and r.frame_index % GIF_EVERY == 0:
+        if self.video and r.frame_number % GIF_EVERY == 0:
             from PIL import Image
 
             self.gif_frames.append(Image.fromarray(img).quantize(colors=128, method=Image.Quantize.MEDIANCUT))
-        if r.frame_index % self.strip_every == 0:
-            self.strip.append((r.frame_index, r.t_ns / 1e9, img.copy()))
+        if r.frame_number % self.strip_every == 0:
+            self.strip.append((r.frame_number, r.t_ns / 1e9, img.copy()))
         self.n += 1
 
     def close(self) -> dict:
@@ -110,8 +113,12 @@ class _FrameSink:
 
 
 # ---------------------------------------------------------------------- figures
-def _setup_figure(res):
-    """Corners seen by the calibration views, pivot residuals, TRE vs predicted TRE per target."""
+def _setup_figure(res, repeated=None):
+    """Corners seen by the calibration views, pivot residuals, TRE vs predicted TRE per target.
+
+    With `repeated` (a `RepeatedRegistrationResult`) the right panel sets the measured RMS TRE over its K
+    registrations beside the predicted RMS TRE (like with like), the single registration's numbers lighter.
+    """
     plt = _plt()
     scope, pointer, reg = res.scope, res.pointer, res.registration
     fig, ax = plt.subplots(1, 3, figsize=(13.5, 4.0))
@@ -123,7 +130,13 @@ def _setup_figure(res):
     ax[0].set_xlim(0, w - 1)
     ax[0].set_ylim(h - 1, 0)
     ax[0].set_aspect("equal")
-    ax[0].set_title(f"{scope.n_views} chessboard views ({w}x{h}): corners, +{scope.noise_px:g} px noise", fontsize=9)
+    if scope.corners == "detected":
+        used = scope.n_detected - scope.n_rejected
+        ax[0].set_title(f"{used} of {scope.n_views} rendered views ({w}x{h}): detected corners, "
+                        f"{scope.detection_rms_px:.2f} px RMS from the truth", fontsize=9)
+    else:
+        ax[0].set_title(f"{scope.n_views} chessboard views ({w}x{h}): corners, +{scope.noise_px:g} px noise",
+                        fontsize=9)
     ax[0].set_xlabel("u (px)")
     ax[0].set_ylabel("v (px)")
     r = np.linalg.norm(pointer.calibration.residuals_mm, axis=1)
@@ -134,13 +147,24 @@ def _setup_figure(res):
                     f"RMS {pointer.calibration.rms_3d_mm:.2f} mm", fontsize=9)
     names = list(reg.target_names)
     x = np.arange(len(names))
-    ax[2].bar(x - 0.2, reg.report.tre_mm, 0.4, label="measured TRE")
-    ax[2].bar(x + 0.2, reg.report.predicted_tre_mm, 0.4, label="predicted (Fitzpatrick, eq. 2.22)")
+    if repeated is None:
+        ax[2].bar(x - 0.2, reg.report.tre_mm, 0.4, label="measured TRE")
+        ax[2].bar(x + 0.2, reg.report.predicted_tre_mm, 0.4, label="predicted (Fitzpatrick, eq. 2.22)")
+    else:
+        k = repeated.n_trials
+        ax[2].bar(x - 0.3, reg.report.tre_mm, 0.2, color="#9ecae1", label="measured TRE, one registration")
+        ax[2].bar(x - 0.1, reg.report.predicted_tre_mm, 0.2, color="#fdd0a2",
+                  label="predicted RMS TRE from its FRE")
+        ax[2].bar(x + 0.1, repeated.tre_rms_measured_mm, 0.2, color="#2171b5",
+                  label=f"measured RMS TRE over {k} registrations")
+        ax[2].bar(x + 0.3, repeated.tre_rms_predicted_mm, 0.2, color="#d94801",
+                  label=f"predicted RMS TRE (eq. 2.22, FLE from the {k} FREs)")
     ax[2].axhline(THESIS["tre_bar_mm"], color="#b00", ls="--", lw=1, label="2 mm bar")
     ax[2].set_xticks(x)
     ax[2].set_xticklabels([n.replace("_", "\n") for n in names], fontsize=7)
     ax[2].set_ylabel("TRE at the structure centroid (mm)")
-    ax[2].set_title(f"registration: FRE {reg.report.fre_mm:.2f} mm, {len(reg.landmark_names)} landmarks", fontsize=9)
+    ax[2].set_title(f"registration: FRE {reg.report.fre_mm:.2f} mm, {len(reg.landmark_names)} landmarks"
+                    + ("" if repeated is None else f"; RMS over {repeated.n_trials} acquisitions"), fontsize=9)
     ax[2].legend(fontsize=7)
     fig.tight_layout()
     return fig
@@ -249,7 +273,8 @@ def _fmt_pm(m, s) -> str:
 
 # ---------------------------------------------------------------------- the section
 def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stability_trials: int = 5,
-             flythrough_options: dict | None = None, video: bool = True, depth_path: str = "fused") -> dict:
+             flythrough_options: dict | None = None, video: bool = True, depth_path: str = "fused",
+             tre_trials: int = TRE_TRIALS) -> dict:
     """Add the AR end-to-end section to `report` and return its headline numbers.
 
     Args:
@@ -261,17 +286,22 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         flythrough_options: extra `twin_workflow.fly_through` keyword arguments (tests shorten the flight).
         video: write the GIF and the MP4.
         depth_path: depth path of the live pipeline ("oracle" when no weights are present).
+        tre_trials: K repeated fiducial acquisitions for the measured RMS TRE (`repeat_registration`, about
+            0.5 s each; the workflow's own registration is the first; 0 or 1 skips the repetition).
 
     Returns:
         {"ar_rms_px", "ar_focal_error_px", "ar_handeye_rotation_error_deg", "ar_handeye_translation_error_mm",
          "ar_latency_estimate_ms", "ar_pivot_tip_error_mm", "ar_fre_mm", "ar_tre_rms_mm", "ar_tre_max_mm",
-         "ar_predicted_tre_max_mm", "ar_tre_over_2mm", "ar_annotation_err_mean_mm", "ar_annotation_err_p95_mm",
+         "ar_predicted_tre_max_mm", "ar_tre_over_2mm", "ar_tre_trials", "ar_tre_rms_measured_mm",
+         "ar_tre_rms_predicted_mm", "ar_tre_rms_measured_max_mm", "ar_tre_rms_predicted_max_mm",
+         "ar_tre_rms_ratio_min", "ar_tre_rms_ratio_max", "ar_detection_rms_px", "ar_calibration_views_used",
+         "ar_annotation_err_mean_mm", "ar_annotation_err_p95_mm",
          "ar_annotation_err_max_mm", "ar_guidance_min_mm", "ar_capture_to_display_p50_ms",
          "ar_stability" (summary dict or None), "ar_depth_path", "ar_mp4", "ar_gif", "ar_seconds"}.
     """
     import json
 
-    from endoar.experiments.twin_workflow import run_workflow
+    from endoar.experiments.twin_workflow import repeat_registration, run_workflow
     from endoar.errors import DataError
     from endoar.twin.scene import TwinScene
 
@@ -282,11 +312,13 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
     sec.text(
         "The whole surgical workflow of the thesis (sections 2.3 and 4.2.4) on the digital twin, every step with "
         "endoar's own modules and every later step fed the earlier steps' estimates, never the truth: (1) the scope's "
-        "intrinsics from simulated chessboard views (corners projected through the twin's lens, 0.2 px noise), its "
-        "hand-eye transform from the simulated EM tracker (held still per view) and solvePnP with the calibrated "
-        "camera, and the EM latency from a free-hand sweep (angular-speed cross-correlation); (2) the EM pointer's "
+        "intrinsics from chessboard views rendered through the twin's lens (distortion, anti-aliasing, light fall-off, "
+        "blur, sensor noise) with the corners detected by OpenCV, its hand-eye transform from the simulated EM "
+        "tracker (held still per view) and solvePnP with the calibrated camera, and the EM latency from a free-hand "
+        "sweep (angular-speed cross-correlation); (2) the EM pointer's "
         "tip by pivot calibration; (3) the phantom registered by touching its landmarks with that pointer (a 0.5 mm "
-        "RMS touch error stands in for landmark identification); (4) the live pipeline flying the scope through "
+        "RMS touch error stands in for landmark identification), the acquisition repeated to compare the measured "
+        "RMS TRE with Fitzpatrick's predicted RMS TRE; (4) the live pipeline flying the scope through "
         "the airway on the estimated hand-eye, registration, latency and intrinsics, with network depth, scripted "
         "annotations (three clicks and a drag, placed early on wall pixels) and proximity guidance. Every estimate "
         "is scored against the twin's ground truth."
@@ -295,7 +327,7 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
     estimator, path, note = None, depth_path, ""
     try:
         if path != "oracle":
-            from endoar.pipeline.live import load_estimator
+            from endoar.pipeline.build import load_estimator
 
             try:
                 estimator = load_estimator(path)
@@ -316,25 +348,46 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         finally:
             files = sink.close()
         t_workflow = time.perf_counter() - t0
+        repeated, t_repeat = None, 0.0
+        if int(tre_trials) >= 2:  # seed + 7: run_workflow's registration seed, so that run is the first trial
+            t1 = time.perf_counter()
+            repeated = repeat_registration(scene.anatomy, res.pointer.tip_in_sensor_mm, n_trials=int(tre_trials),
+                                           seed=seed + 7)
+            t_repeat = time.perf_counter() - t1
         stab = None
         if stability_trials > 0:
             from endoar.experiments.stability import evaluate_stability
 
+            from endoar.experiments.stability import StabilityCalibration
+
+            # the workflow's own estimates (camera, hand-eye, registration, latency) and 6 s trials keep the demo
+            # short; `endoar ar stability` runs the full 5 x 30 s
             stab = evaluate_stability(scene, path=path, trials=int(stability_trials), seed=seed,
-                                      image_size=tuple(image_size))
+                                      image_size=tuple(image_size), trial_s=6.0, estimator=estimator,
+                                      calibration=StabilityCalibration.from_workflow(res.scope, res.registration,
+                                                                                     res.pointer))
     finally:
         scene.close()
     scope, pointer, reg, fly = res.scope, res.pointer, res.registration, res.flythrough
     fs = fly.summary()
 
     # 1-3: calibration and registration
-    sec.figure(_setup_figure(res), "ar_setup.png",
+    k_tre = 0 if repeated is None else repeated.n_trials
+    sec.figure(_setup_figure(res, repeated), "ar_setup.png",
                caption="Left: the detected chessboard corners of the calibration views (colour = view) within the "
                        "scope's circular field (dashed). Middle: pivot residuals of the EM stylus. Right: target "
                        "registration error at each critical structure's centroid, measured (twin truth) and "
-                       "predicted from the fiducial configuration and the FLE estimated from the FRE.")
+                       "predicted from the fiducial configuration and the FLE estimated from the FRE"
+                       + ("." if repeated is None else
+                          f". Eq. 2.22 predicts an RMS over registrations, so the like-with-like pair is the measured "
+                          f"RMS TRE over {k_tre} repeated acquisitions (dark blue) beside the predicted RMS TRE with "
+                          f"the FLE of their pooled FRE (dark orange); the light bars are the single registration "
+                          f"the fly-through uses (one realisation)."))
+    used_views = scope.n_detected - scope.n_rejected
     cal = {
         "calibration views / image size": f"{scope.n_views} / {scope.calibration_size[0]}x{scope.calibration_size[1]}",
+        "boards detected / dropped as outliers / used": [scope.n_detected, scope.n_rejected, used_views],
+        "detected corners vs truth, RMS / max (px)": [scope.detection_rms_px, scope.detection_max_px],
         "reprojection RMS (px)": float(scope.calibration.rms_px),
         "focal length error (px, at the pipeline's size)": scope.focal_error_px,
         "principal point error (px)": scope.principal_point_error_px,
@@ -351,7 +404,9 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         "pivot: RMS residual (mm)": float(pointer.calibration.rms_3d_mm),
     }
     sec.table(cal, reference={
-        "reprojection RMS (px)": f"sqrt(2) x {scope.noise_px:g} px noise = {np.sqrt(2) * scope.noise_px:.3f}",
+        "reprojection RMS (px)": (f"sqrt(2) x {scope.noise_px:g} px noise = {np.sqrt(2) * scope.noise_px:.3f}"
+                                  if scope.corners == "projected" else
+                                  "at most the detected corners' error (the fit absorbs part of it)"),
         "hand-eye rotation error (deg)": THESIS["handeye"],
         "EM latency estimate / truth (ms)": THESIS["em_latency_ms"],
         "pivot: RMS residual (mm)": "Aurora-like EM noise",
@@ -361,17 +416,33 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         "fiducials (landmarks touched)": len(reg.landmark_names),
         "FRE (mm)": rep.fre_mm,
         "FLE estimated from FRE (mm)": rep.fle_mm,
-        "TRE RMS over the targets (mm)": rep.tre_rms_mm,
-        "TRE max (mm)": max(rep.tre_mm),
-        "predicted TRE max (mm, eq. 2.22)": max(rep.predicted_tre_mm),
+        "TRE RMS over the targets, one registration (mm)": rep.tre_rms_mm,
+        "TRE max, one registration (mm)": max(rep.tre_mm),
+        "predicted RMS TRE max from its FRE (mm, eq. 2.22)": max(rep.predicted_tre_mm),
         "registration error rotation / translation (deg / mm)": [reg.rotation_error_deg, reg.translation_error_mm],
         "TRE over the 2 mm bar": bool(rep.tre_over_2mm),
     }
-    sec.table(regt, reference={"TRE max (mm)": f"<= {THESIS['tre_bar_mm']:g} mm for safe navigation [47]",
-                               "TRE RMS over the targets (mm)": THESIS["tre_literature"]},
+    if repeated is not None:
+        rd = repeated.to_dict()
+        regt[f"RMS TRE over {k_tre} acquisitions, measured / predicted (mm)"] = [rd["tre_rms_measured_mm"],
+                                                                              rd["tre_rms_predicted_mm"]]
+        regt[f"FLE from the pooled FRE of {k_tre} acquisitions (mm)"] = repeated.fle_pooled_mm
+        regt["measured / predicted RMS TRE per target, min / max"] = [float(repeated.ratio.min()),
+                                                                      float(repeated.ratio.max())]
+    sec.table(regt, reference={"TRE max, one registration (mm)":
+                               f"<= {THESIS['tre_bar_mm']:g} mm for safe navigation [47]",
+                               "TRE RMS over the targets, one registration (mm)": THESIS["tre_literature"]},
               header=("phantom registration", "endoar", "thesis"))
-    sec.grid(["target", "measured TRE (mm)", "predicted TRE (mm)"],
-             [[n, float(a), float(b)] for n, a, b in zip(reg.target_names, rep.tre_mm, rep.predicted_tre_mm)])
+    if repeated is None:
+        sec.grid(["target", "measured TRE (mm)", "predicted TRE (mm)"],
+                 [[n, float(a), float(b)] for n, a, b in zip(reg.target_names, rep.tre_mm, rep.predicted_tre_mm)])
+    else:
+        sec.grid(["target", "measured TRE, one registration (mm)", "predicted RMS TRE from its FRE (mm)",
+                  f"measured RMS TRE over {k_tre} (mm)", f"predicted RMS TRE, FLE of the {k_tre} FREs (mm)",
+                  "measured / predicted RMS"],
+                 [[n, float(a), float(b), float(c), float(d), float(c / d)]
+                  for n, a, b, c, d in zip(reg.target_names, rep.tre_mm, rep.predicted_tre_mm,
+                                           repeated.tre_rms_measured_mm, repeated.tre_rms_predicted_mm)])
 
     # 4: the fly-through
     if files["gif"] is not None:  # shown 3x, pixelated, so the small frames stay readable
@@ -435,10 +506,17 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
 
         stab_summary = stab.summary()
         sec.text(
-            f"Stability protocol of thesis 4.3.2 ({len(stab.trials)} forward-backward trials at 3 mm/s, 50 Hz, with a "
-            f"virtual sphere on the wall; {stab.depth_source}; {stab.image_size[0]}x{stab.image_size[1]}). The thesis "
-            "reports the depth at the sphere and the latency discrepancy; endoar adds the annotation's re-projection "
-            "error and drift and the ablations (no latency compensation; no temporal depth filter)."
+            f"Stability protocol of thesis 4.3.2 ({len(stab.trials)} trials of {stab.settings['trial_s']:.0f} s "
+            f"pushing and pulling the scope at 3 mm/s with a {stab.settings['sway_mm']:g} mm lateral sway, "
+            f"{stab.settings['rate_hz']:g} Hz, with a "
+            f"virtual sphere on the wall; {stab.depth_source}; {stab.image_size[0]}x{stab.image_size[1]}; the chain on "
+            f"the workflow's {stab_summary['calibration']} camera, hand-eye and registration, compensating the "
+            f"{stab_summary['latency_compensation']} EM latency; EM jitter, video jitter, inference and display "
+            "times modelled). The thesis reports the depth at the sphere and the latency discrepancy; endoar adds "
+            "the annotation's re-projection error, drift and 3-D error, and the other latency compensations on the "
+            "same tracker samples: the twin's true latency (an upper bound, the twin's truth), the naive newest "
+            "sample at display time, none. depth_mae_mm is the per-frame (unfiltered) network depth; "
+            "filtered_depth_mae_mm the temporally filtered one."
         )
         sec.grid(["quantity", "endoar", "thesis (4.4.2)"],
                  [[k, stab_summary.get(k), THESIS_STABILITY.get(k, "-")] for k in KEYS]
@@ -451,8 +529,10 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
     seconds = time.perf_counter() - t0
     sec.text(f"Section computed in {seconds:.0f} s (workflow {t_workflow:.0f} s incl. setup; steps "
              + ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items())
+             + (f"; {k_tre} repeated registrations {t_repeat:.1f} s" if repeated is not None else "")
              + (f"; stability {stab.seconds:.0f} s" if stab is not None else "") + ").")
-    record = {"workflow": res.to_dict(), "stability": None if stab is None else stab.to_dict(), "seconds": seconds}
+    record = {"workflow": res.to_dict(), "stability": None if stab is None else stab.to_dict(), "seconds": seconds,
+              "repeated_registration": None if repeated is None else repeated.to_dict()}
     (out / "ar_workflow.json").write_text(json.dumps(to_jsonable(record)))
     logger.info("AR section built in %.1f s", seconds)
     return {
@@ -467,6 +547,15 @@ def build_ar(report: Report, out_dir, seed: int = 0, *, image_size=SIZE, stabili
         "ar_tre_max_mm": max(rep.tre_mm),
         "ar_predicted_tre_max_mm": max(rep.predicted_tre_mm),
         "ar_tre_over_2mm": bool(rep.tre_over_2mm),
+        "ar_tre_trials": k_tre,
+        "ar_tre_rms_measured_mm": None if repeated is None else rd["tre_rms_measured_mm"],
+        "ar_tre_rms_predicted_mm": None if repeated is None else rd["tre_rms_predicted_mm"],
+        "ar_tre_rms_measured_max_mm": None if repeated is None else float(repeated.tre_rms_measured_mm.max()),
+        "ar_tre_rms_predicted_max_mm": None if repeated is None else float(repeated.tre_rms_predicted_mm.max()),
+        "ar_tre_rms_ratio_min": None if repeated is None else float(repeated.ratio.min()),
+        "ar_tre_rms_ratio_max": None if repeated is None else float(repeated.ratio.max()),
+        "ar_detection_rms_px": scope.detection_rms_px,
+        "ar_calibration_views_used": used_views,
         "ar_annotation_err_mean_mm": fs["annotation_err_mean_mm"],
         "ar_annotation_err_p95_mm": fs["annotation_err_p95_mm"],
         "ar_annotation_err_max_mm": fs["annotation_err_max_mm"],

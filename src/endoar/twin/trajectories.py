@@ -8,6 +8,9 @@ mm; camera = OpenCV, z along the optical axis). Generators, all deterministic in
   pathway"); optional smooth seeded wobble of the position and view direction.
 - `forward_backward`: back and forth along the centreline at constant speed (the thesis's stability
   test, section 4.3.2: ~3 mm/s, sampled at 50 Hz), ending where it started.
+- `forward_backward_sway`: the same push-pull for a given duration, with a lateral sway of the camera
+  across the path and an optional wander of the gaze about a target (motion across the view as well
+  as along it: what makes a depth error visible as parallax).
 - `look_around`: random positions along the centreline, view directions random within a cone about
   the path direction and a random roll: views a hand-held scope takes when the surgeon looks about.
 
@@ -41,6 +44,7 @@ __all__ = [
     "camera_rotation_looking_along",
     "centreline_flythrough",
     "forward_backward",
+    "forward_backward_sway",
     "look_around",
     "SUPERIOR",
 ]
@@ -656,6 +660,124 @@ def forward_backward(
         "seed": int(seed),
     }
     return Trajectory(k / rate, poses, meta=meta)
+
+
+def forward_backward_sway(
+    anatomy,
+    duration_s: float = 30.0,
+    speed_mm_s: float = 3.0,
+    rate_hz: float = 50.0,
+    amplitude_mm: float = 3.0,
+    start_fraction: float = 0.3,
+    *,
+    sway_mm: float = 1.5,
+    sway_period_s=(5.3, 7.9),
+    target_mm=None,
+    gaze_deg: float = 0.0,
+    gaze_period_s=(9.7, 13.1),
+    seed: int = 0,
+    margin_mm: float = 1.0,
+    look_ahead_mm: float = 3.0,
+    path: CentrelinePath | None = None,
+) -> Trajectory:
+    """Push-pull along the centreline for `duration_s` with a lateral sway across it.
+
+    Along the path: a triangle wave of `amplitude_mm` at `speed_mm_s` (as `forward_backward`, but for a
+    given duration: it need not end where it started). Across it: a Lissajous sway
+    `sway_mm * (sin(2 pi t / T1 + p1) a + sin(2 pi t / T2 + p2) b)` in the plane perpendicular to the
+    path (a, b as the tremor of `forward_backward`; phases seeded), bounded per pose so that the camera
+    keeps `margin_mm` of clearance (the sway is smaller where the airway is narrow). The optical axis
+    looks at `target_mm` (or ahead along the path), turned away from it by a smooth gaze wander of
+    up to `gaze_deg` (two sinusoids of periods `gaze_period_s` about the image axes; 0: exactly on it).
+
+    Args:
+        anatomy: an `Anatomy` with a centreline.
+        duration_s: length, s (> 0); samples at k / rate_hz, k = 0 .. round(duration_s * rate_hz).
+        speed_mm_s: speed along the path, mm/s.
+        rate_hz: sampling rate, Hz.
+        amplitude_mm: forward travel of each push, mm.
+        start_fraction: where the motion starts, fraction of the usable path (moved back if the
+            amplitude would run past its end).
+        sway_mm: amplitude of the lateral sway per axis, mm (0: none).
+        sway_period_s: (T1, T2) periods of the sway's two axes, s.
+        target_mm: (3,) a fixed point the optical axis looks at (a virtual sphere on the wall), model
+            frame, mm; None: look ahead along the path.
+        gaze_deg: largest turn of the optical axis away from the target per image axis, deg.
+        gaze_period_s: periods of the gaze wander about the two image axes, s.
+        seed: seed of the sway and gaze phases.
+        margin_mm, look_ahead_mm, path: as `forward_backward`.
+
+    Raises:
+        ValueError: bad durations, speeds, rates, amplitudes or periods, an amplitude longer than the
+            usable path, or a target on the camera path.
+    """
+    rate = _check_rate(rate_hz)
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s: expected > 0 s, got {duration_s}")
+    if not speed_mm_s > 0:
+        raise ValueError(f"speed_mm_s: expected > 0, got {speed_mm_s}")
+    if not amplitude_mm > 0:
+        raise ValueError(f"amplitude_mm: expected > 0, got {amplitude_mm}")
+    if not (sway_mm >= 0 and gaze_deg >= 0):
+        raise ValueError(f"sway_mm, gaze_deg: expected >= 0, got {sway_mm}, {gaze_deg}")
+    periods = np.asarray(sway_period_s, dtype=np.float64).ravel()
+    g_periods = np.asarray(gaze_period_s, dtype=np.float64).ravel()
+    if periods.shape != (2,) or g_periods.shape != (2,) or not (np.all(periods > 0) and np.all(g_periods > 0)):
+        raise ValueError(f"sway_period_s, gaze_period_s: expected two periods > 0 s each, got {sway_period_s}, "
+                         f"{gaze_period_s}")
+    path = path or CentrelinePath(anatomy, margin_mm=margin_mm)
+    amp = float(amplitude_mm)
+    usable = path.s_max - path.s_min
+    if amp > usable:
+        raise ValueError(f"amplitude_mm: {amplitude_mm} mm exceeds the usable path length {usable:.2f} mm")
+    s0 = min(float(path.fraction_to_s(start_fraction)), path.s_max - amp)
+    n = int(round(float(duration_s) * rate)) + 1
+    t = np.arange(n) / rate
+    travel = (speed_mm_s * t) % (2.0 * amp)
+    s = s0 + np.where(travel <= amp, travel, 2.0 * amp - travel)
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0.0, 2.0 * np.pi, 4)
+    offsets = None
+    if sway_mm > 0:
+        wave = np.stack([np.sin(2.0 * np.pi * t / periods[i] + phase[i]) for i in range(2)], axis=1)
+        basis = [_perpendicular_basis(tg) for tg in path.tangent(s)]
+        offsets = float(sway_mm) * np.stack([wave[i, 0] * a + wave[i, 1] * b for i, (a, b) in enumerate(basis)])
+        offsets = _safe_offsets(path, s, offsets)
+    pos = path.point(s) + (0.0 if offsets is None else offsets)
+    if target_mm is not None:
+        target = check_shape(target_mm, "3", name="target_mm")
+        dirs = target[None, :] - pos
+        if np.any(np.linalg.norm(dirs, axis=1) < 1e-6):
+            raise ValueError("target_mm: lies on the camera path; pick a point on the wall ahead")
+    else:
+        dirs = path.view_direction(s, look_ahead_mm)
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    if gaze_deg > 0:
+        ang = np.radians(float(gaze_deg)) * np.stack(
+            [np.sin(2.0 * np.pi * t / g_periods[i] + phase[2 + i]) for i in range(2)], axis=1)
+        for i in range(n):
+            a, b = _perpendicular_basis(dirs[i])
+            dirs[i] = Rotation.from_rotvec(ang[i, 0] * a + ang[i, 1] * b).apply(dirs[i])
+    poses = _poses_along(path, s, look_ahead_mm, offsets=offsets, view_dirs=dirs)
+    lateral = np.zeros(n) if offsets is None else np.linalg.norm(offsets, axis=1)
+    meta = {
+        "generator": "forward_backward_sway",
+        "duration_s": float(t[-1]),
+        "speed_mm_s": float(speed_mm_s),
+        "rate_hz": rate,
+        "amplitude_mm": amp,
+        "s_start_mm": s0,
+        "sway_mm": float(sway_mm),
+        "sway_period_s": periods.tolist(),
+        "sway_max_mm": float(lateral.max()),
+        "sway_rms_mm": float(np.sqrt(np.mean(lateral**2))),
+        "gaze_deg": float(gaze_deg),
+        "gaze_period_s": g_periods.tolist(),
+        "margin_mm": path.margin_mm,
+        "target_mm": None if target_mm is None else np.asarray(target_mm, dtype=float).tolist(),
+        "seed": int(seed),
+    }
+    return Trajectory(t, poses, meta=meta)
 
 
 def look_around(
