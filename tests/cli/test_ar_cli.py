@@ -10,7 +10,8 @@ KEYS = {"depth_mae_mm", "depth_mae_std_mm", "depth_max_err_mm", "latency_discrep
 
 def test_feature_ar_stability_json_contract(capsys, tmp_path):
     code = main(["ar", "stability", "--scene", "nasal", "--path", "oracle", "--trials", "1", "--size", "48x48",
-                 "--amplitude", "1.2", "--no-ablation", "--out", str(tmp_path), "--json"])
+                 "--amplitude", "1.2", "--no-ablation", "--trial-s", "4", "--calibration", "true",
+                 "--out", str(tmp_path), "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
     data = json.loads(out)  # exactly one JSON object on stdout
@@ -18,6 +19,7 @@ def test_feature_ar_stability_json_contract(capsys, tmp_path):
     assert all(isinstance(data[k], float) for k in KEYS)
     assert data["depth_mae_mm"] < 1.5 and data["latency_discrepancy_ms"] < 15.0
     assert data["n_trials"] == 1 and data["no_compensation"] is None
+    assert data["trial_s"] == 4.0 and data["calibration"] == "true"  # the twin's truth, and labelled so
     assert json.loads((tmp_path / "stability.json").read_text())["depth_mae_mm"] == data["depth_mae_mm"]
     assert {p.rsplit("/", 1)[-1] for p in data["plots"]} == {"ar_latency_compensation.png", "ar_depth_filter.png"}
 

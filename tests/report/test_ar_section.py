@@ -115,4 +115,4 @@ def test_feature_demo_serve_starts_the_live_ui_with_its_defaults(monkeypatch):
     monkeypatch.setattr(serve_mod, "serve", fake)
     assert main(["demo", "--serve", "--seed", "3"]) == 0
     assert got == {"host": "127.0.0.1", "port": 8765, "token": None, "scene": "nasal", "size": "256x256", "fps": 8.0,
-                   "image_format": "jpeg", "seed": 3, "plan": None, "allow_host": None}
+                   "image_format": "jpeg", "seed": 3, "plan": None, "allow_host": None, "depth": "fused"}
