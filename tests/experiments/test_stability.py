@@ -164,9 +164,10 @@ def test_feature_latency_compensation_modes_on_the_same_samples(quiet_trials, sc
     t = quiet_trials[1.5, 0.0]
     m = t.modes
     assert t.compensation == "estimated" and set(m) == set(COMPENSATIONS)
-    # the estimated latency, with EM jitter |N(0, 5 ms)| (mean 4 ms) that the jitter-free temporal calibration does
-    # not see: within a few ms of the true motion; the twin's true 80 ms alike
-    assert 0.0 < m["estimated"].lag_ms < 8.0 and 0.0 < m["true"].lag_ms < 8.0
+    # the estimated latency: the temporal calibration runs on the same jittery tracker (|N(0, 5 ms)|, mean 4 ms), so
+    # it compensates the mean delay: within a few ms of the true motion; the twin's nominal 80 ms leaves the
+    # jitter's mean behind
+    assert abs(m["estimated"].lag_ms) < 6.0 and 0.0 < m["true"].lag_ms < 8.0
     assert m["none"].lag_ms == pytest.approx(84.0, abs=5.0)
     # naive: the newest sample at display time. With 100 ms video vs 80 ms EM latency it is as old as the frame
     # on average, but sample-and-hold and the video jitter make it jump: per-frame pose error > 2x estimated's

@@ -186,12 +186,13 @@ class StabilityCalibration:
                 else 1e3 * self.latency_estimate_s, "scores": dict(self.scores), "seconds": float(self.seconds)}
 
 
-def calibrate(scene, *, seed: int = 0, tracker_latency_s: float = TRACKER_LATENCY_S) -> StabilityCalibration:
+def calibrate(scene, *, seed: int = 0, tracker_latency_s: float = TRACKER_LATENCY_S,
+              tracker_jitter_s: float = TRACKER_JITTER_S) -> StabilityCalibration:
     """Calibrate the scope, the pointer and register the phantom on the twin (module docstring)."""
     from endoar.experiments.twin_workflow import calibrate_pointer, calibrate_scope, register_phantom
 
     t0 = time.perf_counter()
-    scope = calibrate_scope(scene, seed=seed, tracker_latency_s=tracker_latency_s)
+    scope = calibrate_scope(scene, seed=seed, tracker_latency_s=tracker_latency_s, tracker_jitter_s=tracker_jitter_s)
     pointer = calibrate_pointer(seed=seed + 5)
     reg = register_phantom(scene.anatomy, pointer.tip_in_sensor_mm, seed=seed + 7)
     return StabilityCalibration.from_workflow(scope, reg, pointer, time.perf_counter() - t0)
@@ -781,7 +782,7 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
         if isinstance(calibration, StabilityCalibration):
             cal = calibration
         elif calibration == "estimated":
-            cal = calibrate(scene, seed=seed, tracker_latency_s=tracker_latency_s)
+            cal = calibrate(scene, seed=seed, tracker_latency_s=tracker_latency_s, tracker_jitter_s=tracker_jitter_s)
         elif calibration == "true":
             cal = true_calibration()
         else:

@@ -403,6 +403,7 @@ def _sweep(t_s, amplitude_mm: float, amplitude_deg: float) -> np.ndarray:
 
 def _estimate_latency(camera: CameraModel, true_camera: CameraModel, camera_from_sensor: np.ndarray,
                       tracker_from_pattern: np.ndarray, obj: np.ndarray, *, latency_s: float, noise_px: float,
+                      jitter_s: float = 0.0,
                       duration_s: float, video_hz: float, seed: int, corners: str = "detected",
                       render_options: dict | None = None) -> tuple[TimeOffset, int]:
     """Temporal calibration: PnP camera motion (capture stamps) vs EM sensor motion (arrival stamps).
@@ -448,7 +449,8 @@ def _estimate_latency(camera: CameraModel, true_camera: CameraModel, camera_from
         raise CalibrationError(f"temporal calibration: only {len(ref_t)} of {len(t_video)} video frames see the board")
     em = SimulatedEMTracker(lambda t: tracker_from_pattern @ pattern_from_camera(t)[0],
                             tools={_SCOPE: EMToolSpec(SensorCoils.six_dof(), camera_from_sensor)},
-                            latency_s=latency_s, duration_s=duration_s - 0.05, seed=seed + 29, t0_ns=0)
+                            latency_s=latency_s, jitter_s=jitter_s, duration_s=duration_s - 0.05, seed=seed + 29,
+                            t0_ns=0)
     em_t, em_p = [], []
     for s in em:
         p = s.pose(_SCOPE)
@@ -465,7 +467,7 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
                     flags: int = 0, calibration_size=(256, 256), tracker_latency_s: float = AURORA_LIKE_LATENCY_S,
                     temporal: bool = True, sweep_s: float = 6.0, video_hz: float = 30.0,
                     tracker_from_world=None, corners: str = "detected", render_options: dict | None = None,
-                    sweep_corners: str | None = None) -> ScopeCalibrationResult:
+                    sweep_corners: str | None = None, tracker_jitter_s: float = 0.0) -> ScopeCalibrationResult:
     """Calibrate the twin's scope: intrinsics, hand-eye and EM latency (module docstring, step 1).
 
     Args:
@@ -480,6 +482,8 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
         calibration_size: (w, h) the calibration images are taken at, px (the scope's native 256 x 256 of
             DESIGN.md section 4; None: the scene's size); the result is scaled to the scene's size.
         tracker_latency_s: EM latency of the simulated tracker, s (what the sweep estimates).
+        tracker_jitter_s: its per-sample jitter, s (the same tracker as in the live run: the sweep then measures
+            the mean delay the live sync must compensate, jitter included).
         temporal: run the temporal calibration sweep.
         sweep_s, video_hz: length of the sweep, s, and its video rate, Hz.
         tracker_from_world: patient / board placement in the tracker (default `DEFAULT_TRACKER_FROM_WORLD`).
@@ -556,7 +560,8 @@ def calibrate_scope(scene, *, n_views: int = 15, noise_px: float = 0.2, dwell_s:
     offset, n_sweep = None, 0
     if temporal:
         offset, n_sweep = _estimate_latency(native, true_native, camera_from_sensor, tracker_from_pattern, obj,
-                                            latency_s=tracker_latency_s, noise_px=noise_px, duration_s=sweep_s,
+                                            latency_s=tracker_latency_s, jitter_s=tracker_jitter_s,
+                                            noise_px=noise_px, duration_s=sweep_s,
                                             video_hz=video_hz, seed=seed, corners=sweep_corners,
                                             render_options=render_options)
     res = ScopeCalibrationResult(
