@@ -61,7 +61,7 @@ from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform, transform_points
 from endoar.streams.synced import SyncedPose
 
-__all__ = ["LiveFrame", "LiveSession", "LimitError", "StoreFullError", "SessionStore", "TwinCalibration",
+__all__ = ["EncodedFrame", "LiveSession", "LimitError", "StoreFullError", "SessionStore", "TwinCalibration",
            "twin_calibration", "UI_LAYERS", "DEPTH_SOURCES", "TRUTH_COLOUR", "MAX_ANNOTATIONS", "MAX_TOTAL_POINTS",
            "MAX_POLYLINE_POINTS", "MAX_DRAG_SAMPLES", "MAX_LABEL_CHARS", "POLYLINE_SPACING_MM"]
 
@@ -279,8 +279,8 @@ def twin_calibration(scene, seed: int = 0) -> TwinCalibration:
 
 # ---------------------------------------------------------------------- frames
 @dataclass(frozen=True, eq=False)
-class LiveFrame:
-    """One displayed frame (an `ARFrame` of the chain, encoded, with the twin's truth of its annotations).
+class EncodedFrame:
+    """One displayed frame of the browser: an `ARFrame` of the chain, encoded, with the twin's truth of its annotations.
 
     Attributes:
         index: the session's frame number (increasing; a redraw of a paused view is a new one).
@@ -447,12 +447,12 @@ class LiveSession:
         self._ct_spacing_mm = float(ct_spacing_mm)
         self._volume = None
         self._triplanar: tuple[float, dict[str, bytes]] | None = None
-        self._history: OrderedDict[int, LiveFrame] = OrderedDict()
+        self._history: OrderedDict[int, EncodedFrame] = OrderedDict()
         self._history_len = max(1, int(history))
         self._truths: dict[str, np.ndarray] = {}  # id -> (K, 3) true surface points, world (true) frame, mm
         self._render_lock = threading.Lock()
         self._new_frame = threading.Condition(self._lock)
-        self._latest: LiveFrame | None = None
+        self._latest: EncodedFrame | None = None
         self._index = -1
         self._paused = False
         self._thread: threading.Thread | None = None
@@ -544,7 +544,7 @@ class LiveSession:
         """Pause (the scope stops; the overlay still redraws on changes) or resume."""
         self._paused = bool(paused)
 
-    def step(self, advance: bool = True) -> LiveFrame:
+    def step(self, advance: bool = True) -> EncodedFrame:
         """The next video frame through the chain (one frame on its simulated clock), or - paused, or with
         `advance` False - the latest one drawn again with the current annotations and layers; returns it."""
         with self._render_lock:
@@ -571,8 +571,8 @@ class LiveSession:
                 ar = pipeline.redraw(previous.ar)
             return self._compose(ar, pipeline, toggles, draw_truth, version)
 
-    def _compose(self, ar, pipeline, toggles: dict, draw_truth: bool, version: int) -> LiveFrame:
-        """The LiveFrame of a drawn ARFrame; `toggles`, `draw_truth`, `version`: the layers and the store version
+    def _compose(self, ar, pipeline, toggles: dict, draw_truth: bool, version: int) -> EncodedFrame:
+        """The EncodedFrame of a drawn ARFrame; `toggles`, `draw_truth`, `version`: the layers and the store version
         read before it was drawn (it shows them or newer ones)."""
         truth = self._truth_of(ar, self._projected_of(ar, pipeline, version, self.store.version))
         overlay = ar.overlay
@@ -582,7 +582,7 @@ class LiveSession:
         g = ar.guidance.to_dict() if ar.guidance is not None else {}
         with self._lock:
             self._index += 1
-            frame = LiveFrame(self._index, int(ar.t_ns), int(ar.frame_number), np.asarray(ar.pose.world_from_tool),
+            frame = EncodedFrame(self._index, int(ar.t_ns), int(ar.frame_number), np.asarray(ar.pose.world_from_tool),
                               ar.depth_mm, ar.image, encoded, mime, float(ar.capture_to_display_ms), g, toggles, ar,
                               pipeline, self._loop_count, version, truth)
             self._latest = frame
@@ -611,11 +611,11 @@ class LiveSession:
             return float("nan")
         return (len(t) - 1) / (t[-1] - t[0])
 
-    def latest(self) -> LiveFrame | None:
+    def latest(self) -> EncodedFrame | None:
         with self._lock:
             return self._latest
 
-    def wait_frame(self, after_index: int, timeout_s: float) -> LiveFrame | None:
+    def wait_frame(self, after_index: int, timeout_s: float) -> EncodedFrame | None:
         """The latest frame once its index exceeds `after_index` (None on timeout)."""
         deadline = time.monotonic() + timeout_s
         with self._new_frame:
@@ -626,7 +626,7 @@ class LiveSession:
                 self._new_frame.wait(left)
             return self._latest
 
-    def _frame_for(self, index: int | None) -> LiveFrame:
+    def _frame_for(self, index: int | None) -> EncodedFrame:
         """The frame the user saw (one of the last `history`), else the latest."""
         with self._lock:
             if index is not None and int(index) in self._history:
@@ -653,7 +653,7 @@ class LiveSession:
         return np.clip(np.floor(np.array([u, v], dtype=np.float64) + 0.5), 0, [w - 1, h - 1])
 
     @staticmethod
-    def _on_pipeline(f: LiveFrame) -> int:
+    def _on_pipeline(f: EncodedFrame) -> int:
         """The chain's frame number of `f`, checked to be in its pipeline's history (else DataError)."""
         n = int(f.ar.frame_number)
         got = f.pipeline.frame(n)
@@ -776,7 +776,7 @@ class LiveSession:
             return out
 
     # ------------------------------------------------------------------ the twin's truth (scoring only)
-    def _note_truth(self, ann, frames: Sequence[LiveFrame]) -> None:
+    def _note_truth(self, ann, frames: Sequence[EncodedFrame]) -> None:
         """Remember the true surface point(s) of a placed annotation (module docstring)."""
         from endoar.experiments.twin_workflow import true_points
 
@@ -879,7 +879,7 @@ class LiveSession:
             cv2.circle(img, c, int(round((marker + 2.0 * k) * s)), TRUTH_COLOUR, 1, cv2.LINE_8, shift=4)
         return img
 
-    def projected(self, frame: LiveFrame | None = None) -> dict[str, dict]:
+    def projected(self, frame: EncodedFrame | None = None) -> dict[str, dict]:
         """Where each annotation lies in `frame` (default the latest) as the chain drew it: pixels (raw) and
         visibility (the occlusion test against the depth the chain used)."""
         f = frame or self.latest()
@@ -892,7 +892,7 @@ class LiveSession:
         return out
 
     # ------------------------------------------------------------------ tri-planar
-    def _tip(self, f: LiveFrame | None) -> np.ndarray:
+    def _tip(self, f: EncodedFrame | None) -> np.ndarray:
         if f is not None and np.all(np.isfinite(f.world_from_camera)):
             return f.world_from_camera[:3, 3]
         return self.poses[0][:3, 3] if f is None else self.poses[f.trajectory_index % len(self.poses)][:3, 3]
@@ -924,7 +924,7 @@ class LiveSession:
         return pngs
 
     # ------------------------------------------------------------------ state
-    def _annotations_state(self, f: LiveFrame | None) -> dict:
+    def _annotations_state(self, f: EncodedFrame | None) -> dict:
         """The annotation part of the state of frame `f`, cached per (frame, store version): many clients
         and requests per frame cost one projection."""
         key = (-1 if f is None else f.index, self.store.version)
@@ -952,7 +952,7 @@ class LiveSession:
         self._state_cache = (key, part)
         return part
 
-    def state(self, frame: LiveFrame | None = None) -> dict:
+    def state(self, frame: EncodedFrame | None = None) -> dict:
         """JSON-ready state of `frame` (default the latest): annotations, tracking status, pose age,
         latency, fps, warnings, layers, limits, where each annotation projects in that frame, what the chain
         runs on (depth and pose source, calibration) and the error of each annotation against the twin's truth.
@@ -1018,7 +1018,7 @@ class LiveSession:
         return (f"EM tracker (simulated, {1e3 * self.tracker_latency_s:.0f} ms latency) through {he} and {reg}, "
                 f"latency compensated {d['latency_compensated_ms']:.1f} ms ({d['compensation']})")
 
-    def camera_from_world(self, frame: LiveFrame) -> np.ndarray:
+    def camera_from_world(self, frame: EncodedFrame) -> np.ndarray:
         return invert_transform(frame.world_from_camera)
 
 

@@ -37,7 +37,7 @@ resampled at `rate_hz` (frame k at `start + k / rate_hz`, pose by SLERP), with t
 `endoar.devices.em.SimulatedEMTracker`: `t_ns = t0_ns + round((t_k - start_s) * 1e9)` where `t0_ns` is
 the fixed value given, else `now_ns()` when iteration starts; `device_time_s = t_k - start_s`. A video
 frame's stamp is its *acquisition* time, while an EM sample's is its arrival (measurement + latency), so
-with the same `t0_ns` a `Runner` syncs the two streams with `pose_stage(latency_ns=EM latency)`. With
+with the same `t0_ns` a `Runner` syncs the two streams (the chain's `SyncStage` compensates the EM latency). With
 `realtime=True`, `t0_ns` is `now_ns()` at the start and each frame is released no earlier than its
 acquisition time (rendering happens before; a slow renderer delays frames but never changes stamps).
 """
