@@ -141,8 +141,9 @@ def live(
     capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
     meshes (STL files written); processing_ms_p50 / processing_ms_p95 (measured CPU time of the pipeline per frame
     without the twin's rendering, depth inference included on the frames that start one), peak_rss_mb (of this
-    process); depth_size, depth_source, pose_source ("em"), compensation, latency_label ("modelled": the simulated
-    clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
+    process); depth_size, depth_source, pose_source ("em"), compensation and calibration ("true": the twin's own
+    latency, hand-eye, registration and camera; `ar stability` and `serve` run on the calibration workflow's),
+    latency_label ("modelled": the simulated clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
     views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
     --review.
     """
@@ -217,6 +218,7 @@ def live(
                         "tracker_latency_ms": d["tracker_latency_ms"]},
             "path": path.value, "image_size": [w, h], "depth_size": [dw, dh], "depth_source": d["depth_source"],
             "pose_source": d["pose_source"], "compensation": d["compensation"], "latency_label": "modelled",
+            "calibration": d["calibration"],  # "true": the twin's own hand-eye / registration / camera (labelled)
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
