@@ -101,6 +101,24 @@ def test_feature_structure_silhouette_matches_analytic_sphere(camera):
     assert abs(mask.sum() - disc.sum()) / disc.sum() < 0.02
 
 
+def test_feature_overlay_draws_given_projections_and_ignores_stale_ones(camera, frame):
+    """The live chain hands its annotate stage's projections to the overlay: the same image as projecting there;
+    projections of other annotations (a click in between) are not used."""
+    from endoar.ar.annotations import project_annotations
+
+    items = [_point("a", [1.0, -2.0, 20.0]), _point("b", [-3.0, 1.0, 30.0])]
+    depth = np.full((257, 257), 25.0)  # hides "b"
+    pose = SyncedPose.fixed(np.eye(4))
+    plain = render_overlay(frame, camera, pose, annotations=items, depth_mm=depth)
+    given = project_annotations(items, camera, pose, depth)
+    assert [p.visible[0] for p in given] == [True, False]
+    np.testing.assert_array_equal(render_overlay(frame, camera, pose, annotations=items, depth_mm=depth,
+                                                 projected=given), plain)
+    stale = project_annotations(items[:1], camera, pose, None)
+    np.testing.assert_array_equal(render_overlay(frame, camera, pose, annotations=items, depth_mm=depth,
+                                                 projected=stale), plain)
+
+
 def test_feature_structures_at_display_size_filled_coarse_match_the_analytic_disc():
     """At 1024 x 1024 the overlay fills silhouettes at MASK_SIDE_PX and scales them up: still the analytic disc."""
     from endoar.ar.overlay import MASK_SIDE_PX
@@ -117,8 +135,8 @@ def test_feature_structures_at_display_size_filled_coarse_match_the_analytic_dis
     r_px = big.fx * np.tan(np.arcsin(radius / dist))
     yy, xx = np.mgrid[0:1024, 0:1024]
     disc = np.hypot(xx - big.cx, yy - big.cy) <= r_px
+    assert MASK_SIDE_PX < 1024  # so the coarse fill is what this test checks
     assert (mask & disc).sum() / (mask | disc).sum() > 0.98  # coarse fill at 256 px, 4x up
-    assert MASK_SIDE_PX < 1024
 
 
 def test_feature_structures_filled_outlined_target_highlighted(camera, frame):

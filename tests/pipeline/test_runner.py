@@ -108,7 +108,7 @@ def test_feature_raising_stage_does_not_stop_the_threaded_runner(caplog):
     n = 30
     r = Runner(_pipeline(guidance=monitor), ListSource(_frames(n), period_s=0.003), sinks=[sink.append],
                log_every_s=0)
-    with caplog.at_level("WARNING", logger="endoar.pipeline.chain"):
+    with caplog.at_level("WARNING", logger="endoar.pipeline.stages"):
         st = r.run(timeout=20)
     assert sink[-1].frame_number == n - 1  # it kept running to the end
     failed = [f for f in sink if f.errors]

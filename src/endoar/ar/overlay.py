@@ -534,10 +534,11 @@ EXACT_DEPTH_OCCLUSION = {"tolerance_mm": 0.25, "relative_tolerance": 0.0, "occlu
 
 def _draw_annotations(img, items: Sequence[Annotation], camera, world_from_camera, depth, layers: OverlayLayers,
                       distort: bool, marker_radius_mm: float, colours, occlusion: dict | None = None,
-                      ds: DisplayScale | None = None) -> None:
+                      ds: DisplayScale | None = None, projected: Sequence | None = None) -> None:
     if not items:
         return
-    projected = project_annotations(items, camera, world_from_camera, depth, distort=distort, **(occlusion or {}))
+    if projected is None or [p.id for p in projected] != [a.id for a in items]:
+        projected = project_annotations(items, camera, world_from_camera, depth, distort=distort, **(occlusion or {}))
     f = 0.5 * (camera.fx + camera.fy)
     col = _colour("annotation", colours)
     hidden_col = _colour("hidden", colours)
@@ -646,7 +647,7 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
                    annotations: AnnotationStore | Iterable[Annotation] = (), scene: OverlayScene | None = None,
                    depth_mm=None, layers: OverlayLayers = OverlayLayers(), hud: HudInfo | None = None,
                    distort: bool = False, marker_radius_mm: float = 0.75, exact_depth: bool = False,
-                   display_scale: DisplayScale | None = None) -> np.ndarray:
+                   display_scale: DisplayScale | None = None, projected: Sequence | None = None) -> np.ndarray:
     """The augmented frame.
 
     Args:
@@ -666,6 +667,9 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
         exact_depth: `depth_mm` is exact (the twin's oracle): annotations are occluded by the depth at their own
             sub-pixel position with a 0.25 mm margin, not by the lenient 3x3 max + 1 mm + 5 % meant for network depth.
         display_scale: text / HUD / line / marker sizes; default `DisplayScale.for_image(h, w)`.
+        projected: the annotations' `project_annotations` result for this camera, pose, depth and occlusion
+            setting (the live chain's annotate stage), so they are not projected twice; used only when it lists the
+            same annotations in the same order, else they are projected here.
 
     Returns:
         (h, w, 3) uint8 RGB, a new array.
@@ -701,7 +705,8 @@ def render_overlay(image, camera: CameraModel, pose: SyncedPose | None, *,
         if layers.annotations:
             items = annotations.list() if isinstance(annotations, AnnotationStore) else list(annotations)
             _draw_annotations(out, items, camera, world_from_camera, depth, layers, distort, marker_radius_mm,
-                              colours, occlusion=EXACT_DEPTH_OCCLUSION if exact_depth else {}, ds=ds)
+                              colours, occlusion=EXACT_DEPTH_OCCLUSION if exact_depth else {}, ds=ds,
+                              projected=projected)
     else:
         banner = _draw_stale(out, pose, colours, ds)
     if layers.hud:

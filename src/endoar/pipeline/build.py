@@ -83,8 +83,7 @@ def inference_latency(path: str, seed: int = 0) -> LatencyModel:
     if not f.is_file():
         raise DataError(f"{f} not found: run bench/measure_inference.py")
     samples = json.loads(f.read_text())["samples_ms"][path]
-    model = LatencyModel.from_samples(samples, seed=seed, label="modelled")
-    return model
+    return LatencyModel.from_samples(samples, seed=seed, label="modelled")
 
 
 def _resize(image: np.ndarray, size, interpolation) -> np.ndarray:

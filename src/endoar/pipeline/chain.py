@@ -25,6 +25,7 @@ import collections
 import logging
 import threading
 import time
+from dataclasses import replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -35,8 +36,8 @@ from endoar.errors import DataError, FrameError, ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import check_transform
 from endoar.pipeline.clock import LatencyModel
-from endoar.pipeline.stages import (AnnotateStage, ARFrame, DepthStage, GuideStage, OverlayStage, SyncStage,
-                                    UndistortStage, WarpStage, missing_pose)
+from endoar.pipeline.stages import (AnnotateStage, ARFrame, DepthStage, GuideStage, OverlayStage, RateLimitedLog,
+                                    SyncStage, UndistortStage, WarpStage, missing_pose)
 from endoar.pipeline.sync import PoseBuffer
 from endoar.streams.records import TrackingSample, VideoFrame
 
@@ -151,6 +152,7 @@ class ARPipeline:
         self._latest: ARFrame | None = None
         self._lock = threading.RLock()
         self.errors: dict[str, int] = collections.defaultdict(int)
+        self._log = RateLimitedLog()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -196,8 +198,7 @@ class ARPipeline:
             out = fn()
         except Exception as exc:  # never kill the live chain: flagged on the frame, counted, logged
             self.errors[name] += 1
-            if self.errors[name] == 1 or self.errors[name] % 100 == 0:
-                logger.warning("stage %s failed (%d): %s: %s", name, self.errors[name], type(exc).__name__, exc)
+            self._log(f"stage {name!r}", exc)
             errors.append(f"{name}: {type(exc).__name__}: {exc}")
             out = default
         dt = 1e3 * (time.perf_counter() - c0)
@@ -244,20 +245,18 @@ class ARPipeline:
         report = None
         if self.guide is not None:
             report = self._run("guidance", lambda: self.guide(pose), ms, errors)
+        label = "modelled" if (simulated or self.display_cost is not None) else "measured"
         if self.display_cost is not None:
             cost_ms = self.display_cost.sample_s() * 1e3
-            label = "modelled"
-        else:
+        else:  # so far; the overlay's own time is added below
             cost_ms = sum(ms.get(s, 0.0) for s in DISPLAY_STAGES)
-            label = "measured"
-        label = "modelled" if simulated else label
         hud_ms = (now_ns - t_ns) / 1e6 + cost_ms
         warnings = () if report is None else (report.message,)
         level = "OK" if report is None else report.level.value
         hud = HudInfo(latency_ms=hud_ms if 0.0 <= hud_ms <= _MAX_HUD_LATENCY_MS else float("nan"),
                       warnings=warnings, level=level)
-        overlay = self._run("overlay", lambda: self.overlay(image, pose, self.annotations, use_depth, hud), ms,
-                            errors, None)
+        overlay = self._run("overlay", lambda: self.overlay(image, pose, self.annotations, use_depth, hud, projected),
+                            ms, errors, None)
         if overlay is None:
             overlay = np.array(image, dtype=np.uint8, copy=True)
         if self.display_cost is None:
@@ -290,9 +289,7 @@ class ARPipeline:
         warnings = () if frame.guidance is None else (frame.guidance.message,)
         level = "OK" if frame.guidance is None else frame.guidance.level.value
         hud = HudInfo(latency_ms=frame.capture_to_display_ms, warnings=warnings, level=level)
-        overlay = self.overlay(frame.image, frame.pose, self.annotations, use_depth, hud)
-        from dataclasses import replace
-
+        overlay = self.overlay(frame.image, frame.pose, self.annotations, use_depth, hud, projected)
         out = replace(frame, overlay=overlay, projected=projected)
         with self._lock:
             if self._latest is frame:

@@ -35,9 +35,9 @@ import threading
 import time
 from typing import Callable, Iterator, Mapping, Sequence
 
-from endoar.pipeline.chain import ARPipeline
+from endoar.pipeline.chain import ARPipeline, StageTimes
 from endoar.pipeline.clock import WALL_CLOCK, LatencyModel, is_simulated
-from endoar.pipeline.stages import ARFrame
+from endoar.pipeline.stages import ARFrame, RateLimitedLog
 from endoar.streams.latest import LatestValue
 from endoar.pipeline.sinks import RecorderSink
 from endoar.streams.records import TrackingSample, VideoFrame
@@ -48,39 +48,17 @@ logger = logging.getLogger(__name__)
 
 
 
-class _RateLimitedLog:
-    """Log an error the first time, then at most once per `interval_s` with the number suppressed."""
-
-    def __init__(self, interval_s: float = 5.0) -> None:
-        self.interval_s = float(interval_s)
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = collections.defaultdict(int)
-        self._lock = threading.Lock()
-
-    def __call__(self, key: str, exc: BaseException) -> None:
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(key)
-            if last is not None and now - last < self.interval_s:
-                self._suppressed[key] += 1
-                return
-            n = self._suppressed.pop(key, 0)
-            self._last[key] = now
-        more = f" (+{n} more since last report)" if n else ""
-        logger.warning("%s raised %s: %s%s", key, type(exc).__name__, exc, more, exc_info=last is None)
-
-
 class _Sink:
     """One sink: `write(frame)` or a callable; on its own thread with a latest-value slot when threaded."""
 
-    def __init__(self, sink, log: _RateLimitedLog) -> None:
+    def __init__(self, sink, log: RateLimitedLog) -> None:
         self.write = sink.write if hasattr(sink, "write") else sink
         if not callable(self.write):
             raise TypeError(f"sinks: expected objects with write(frame) or callables, got {type(sink).__name__}")
         self.name = getattr(sink, "name", None) or getattr(sink, "__name__", None) or type(sink).__name__
         self.slot = LatestValue[ARFrame](f"sink:{self.name}")
         self.written = self.errors = self.dropped = self.done_seq = 0
-        self.ms: collections.deque = collections.deque(maxlen=1024)
+        self.times = StageTimes(1024)
         self._log = log
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -93,7 +71,7 @@ class _Sink:
         except Exception as exc:  # a failing sink never stops the chain
             self.errors += 1
             self._log(f"sink {self.name!r}", exc)
-        self.ms.append(1e3 * (time.perf_counter() - t0))
+        self.times.record("write", 1e3 * (time.perf_counter() - t0))
 
     def _work(self) -> None:
         seq = 0
@@ -124,12 +102,9 @@ class _Sink:
         return self.done_seq >= self.slot.seq
 
     def summary(self) -> dict:
-        import numpy as np
-
-        ms = np.asarray(self.ms)
-        return {"written": self.written, "dropped": self.dropped, "errors": self.errors,
-                "p50_ms": float(np.percentile(ms, 50)) if ms.size else None,
-                "p95_ms": float(np.percentile(ms, 95)) if ms.size else None}
+        t = self.times.summary("write")
+        return {"written": self.written, "dropped": self.dropped, "errors": self.errors, "p50_ms": t["p50_ms"],
+                "p95_ms": t["p95_ms"]}
 
 
 class Runner:
@@ -166,7 +141,7 @@ class Runner:
         self.simulated = is_simulated(clock)
         self.video_latency = video_latency
         self.recorder = recorder
-        self._log = _RateLimitedLog()
+        self._log = RateLimitedLog()
         all_sinks = list(sinks)
         if recorder is not None:
             all_sinks.append(RecorderSink(recorder))

@@ -21,11 +21,12 @@ clock (ready when computed). Either way one inference runs at a time and it alwa
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -37,10 +38,11 @@ from endoar.geometry.camera import CameraModel
 from endoar.pipeline.clock import LatencyModel, is_simulated
 from endoar.pipeline.sync import PoseBuffer
 from endoar.streams.latest import LatestValue
+from endoar.streams.records import now_ns
 from endoar.streams.synced import SyncedPose, SyncStatus
 
 __all__ = ["POSE_LOOKUPS", "DepthEstimate", "ARFrame", "SyncStage", "UndistortStage", "DepthStage", "WarpStage",
-           "AnnotateStage", "GuideStage", "OverlayStage", "missing_pose"]
+           "AnnotateStage", "GuideStage", "OverlayStage", "missing_pose", "RateLimitedLog"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +53,28 @@ POSE_LOOKUPS = ("capture", "newest")
 
 def missing_pose(t_ns: int, flag: str = "no_pose") -> SyncedPose:
     return SyncedPose("camera", int(t_ns), np.full((4, 4), np.nan), SyncStatus.MISSING, float("inf"), (flag,))
+
+
+class RateLimitedLog:
+    """Log an error the first time, then at most once per `interval_s` with the number suppressed."""
+
+    def __init__(self, interval_s: float = 5.0) -> None:
+        self.interval_s = float(interval_s)
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = collections.defaultdict(int)
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, exc: BaseException) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self.interval_s:
+                self._suppressed[key] += 1
+                return
+            n = self._suppressed.pop(key, 0)
+            self._last[key] = now
+        more = f" (+{n} more since last report)" if n else ""
+        logger.warning("%s raised %s: %s%s", key, type(exc).__name__, exc, more, exc_info=last is None)
 
 
 # ---------------------------------------------------------------------- records
@@ -255,7 +279,6 @@ class DepthStage:
         if len(size) != 2 or min(size) < 8:
             raise ShapeError(f"depth_size: expected (width, height) >= 8 px, got {depth_size!r}")
         self.predict = predict
-        self.display_camera = camera
         self.camera = camera if size == tuple(camera.image_size) else camera.scaled(size)
         self.size = size
         self.latency = latency
@@ -264,8 +287,6 @@ class DepthStage:
             from endoar.depth.temporal import TemporalDepthFilter
 
             self.filter = TemporalDepthFilter(self.camera)
-        from endoar.streams.records import now_ns
-
         self.clock = clock or now_ns
         self._latest: DepthEstimate | None = None
         self._pending: DepthEstimate | None = None  # simulated: computed, not ready yet
@@ -278,7 +299,8 @@ class DepthStage:
         self.errors = 0
         self.dropped = 0
         self.last_error: str | None = None
-        self.compute_ms: list[float] = []  # bounded: the last 1024
+        self._log = RateLimitedLog()
+        self.compute_ms: collections.deque = collections.deque(maxlen=1024)  # the last inferences, ms
 
     # ------------------------------------------------------------------ one inference
     def _compute(self, image, t_ns: int, frame_number: int, pose: SyncedPose, truth, start_ns: int) -> DepthEstimate | None:
@@ -299,10 +321,10 @@ class DepthStage:
             with self._lock:
                 self.errors += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
-            logger.warning("depth: %s", self.last_error)
+            self._log("depth", exc)
             return None
         ms = 1e3 * (time.perf_counter() - c0)
-        self.compute_ms = (self.compute_ms + [ms])[-1024:]
+        self.compute_ms.append(ms)
         with self._lock:
             self._seq += 1
             self.last_error = None
@@ -368,8 +390,6 @@ class DepthStage:
             image, t_ns, frame_number, pose, truth = item
             est = self._compute(image, t_ns, frame_number, pose, truth, 0)
             if est is not None:
-                from dataclasses import replace
-
                 with self._lock:
                     self._latest = replace(est, ready_ns=int(self.clock()))
 
@@ -490,6 +510,9 @@ class OverlayStage:
         self.distort = bool(distort)
         self.exact_depth = bool(exact_depth)
 
-    def __call__(self, image, pose: SyncedPose, store: AnnotationStore, depth, hud: HudInfo) -> np.ndarray:
+    def __call__(self, image, pose: SyncedPose, store: AnnotationStore, depth, hud: HudInfo,
+                 projected: tuple | None = None) -> np.ndarray:
+        """`projected`: the annotate stage's projections of this frame (not computed again)."""
         return render_overlay(image, self.camera, pose, annotations=store, scene=self.scene, depth_mm=depth,
-                              layers=self.layers, hud=hud, distort=self.distort, exact_depth=self.exact_depth)
+                              layers=self.layers, hud=hud, distort=self.distort, exact_depth=self.exact_depth,
+                              projected=projected)
