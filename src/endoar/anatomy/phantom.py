@@ -37,7 +37,8 @@ from endoar.errors import DataError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PARAM_RANGES", "make_nasal_phantom", "draw_phantom_params", "critical_structures"]
+__all__ = ["PARAM_RANGES", "WIDE_PARAM_RANGES", "FAMILIES", "make_nasal_phantom", "draw_phantom_params",
+           "critical_structures"]
 
 #: Seeded shape parameters: name -> (low, high), drawn uniformly in this order; lengths in mm.
 PARAM_RANGES: dict[str, tuple[float, float]] = {
@@ -75,31 +76,109 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "optic_nerve_radius_mm": (1.6, 1.9),
 }
 
+#: The "wide" family (issue 12: training data that spans anatomy): every shape range of `PARAM_RANGES` widened
+#: (septal deviation up to 3.5 mm, swollen or small turbinates, narrow to wide meatus, a larger nasopharynx), plus
+#: a global size (`scale`: the whole phantom, centrelines and structures scaled about the model origin, so lumens
+#: reach the CT airway's widths), a smooth non-rigid deformation of the wall (`deform_mm`, a sum of random
+#: sinusoids of wavelength `deform_wavelength_mm`) and `polyps` tissue blobs on the wall (swelling / polyps).
+#: The ranges are drawn in this order; a draw that leaves a passage closed (septum + turbinate gap wider than the
+#: floor) is redrawn from the same generator, so a seed still gives one phantom.
+WIDE_PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "depth_mm": (60.0, 82.0),
+    "nasopharynx_depth_mm": (12.0, 22.0),
+    "septum_thickness_mm": (1.5, 4.0),
+    "septum_deviation_mm": (-3.5, 3.5),
+    "septum_deviation_y_mm": (20.0, 44.0),
+    "floor_halfwidth_mm": (8.0, 15.0),
+    "olfactory_cleft_mm": (1.8, 5.0),
+    "roof_height_mm": (26.0, 40.0),
+    "choana_height_mm": (15.0, 26.0),
+    "vestibule_length_mm": (8.0, 15.0),
+    "nostril_width_mm": (6.0, 11.0),
+    "nostril_height_mm": (8.0, 14.0),
+    "valve_width_mm": (4.0, 8.0),
+    "inferior_turbinate_z_mm": (6.0, 10.0),
+    "inferior_turbinate_half_height_mm": (2.5, 6.0),
+    "inferior_turbinate_gap_mm": (1.5, 5.5),
+    "inferior_turbinate_head_y_mm": (11.0, 19.0),
+    "middle_meatus_mm": (1.2, 4.5),
+    "middle_turbinate_half_height_mm": (2.2, 5.5),
+    "middle_turbinate_gap_mm": (1.5, 5.0),
+    "middle_turbinate_head_y_mm": (17.0, 27.0),
+    "superior_meatus_mm": (1.0, 3.5),
+    "superior_turbinate_half_height_mm": (1.5, 3.5),
+    "superior_turbinate_gap_mm": (1.5, 4.5),
+    "superior_turbinate_head_y_mm": (30.0, 44.0),
+    "meatus_groove_mm": (1.0, 3.5),
+    "nasopharynx_halfwidth_mm": (8.5, 16.0),
+    "nasopharynx_half_height_mm": (8.5, 16.0),
+    "nasopharynx_centre_z_mm": (6.0, 11.0),
+    "pharynx_radius_mm": (5.0, 9.0),
+    "carotid_radius_mm": (2.2, 2.8),
+    "optic_nerve_radius_mm": (1.5, 2.0),
+    "scale": (0.85, 1.6),
+    "deform_mm": (0.0, 2.0),
+    "deform_wavelength_mm": (14.0, 30.0),
+    "polyps": (0.0, 5.99),
+}
+
+#: Phantom families: name -> shape ranges.
+FAMILIES: dict[str, dict[str, tuple[float, float]]] = {"standard": PARAM_RANGES, "wide": WIDE_PARAM_RANGES}
+_NOT_LENGTHS = ("septum_deviation_mm", "deform_mm", "polyps")  # may be 0 or negative
+
+
+def _passages_open(p: dict[str, float]) -> bool:
+    """Septum half-thickness + deviation + the widest turbinate gap leave >= 2.5 mm to the floor's lateral wall,
+    and the three turbinates fit under the roof."""
+    gaps = max(p["inferior_turbinate_gap_mm"], p["middle_turbinate_gap_mm"], p["superior_turbinate_gap_mm"])
+    room = p["floor_halfwidth_mm"] - 0.5 * p["septum_thickness_mm"] - abs(p["septum_deviation_mm"]) - gaps
+    top = (p["inferior_turbinate_z_mm"] + p["inferior_turbinate_half_height_mm"] + p["middle_meatus_mm"]
+           + 2.0 * p["middle_turbinate_half_height_mm"] + p["superior_meatus_mm"]
+           + 2.0 * p["superior_turbinate_half_height_mm"])
+    return room >= 2.5 and top + 2.0 <= p["roof_height_mm"]
+
+
 _TURBINATES = ("inferior", "middle", "superior")
 _TAIL_OFFSET_MM = {"inferior": 1.0, "middle": 3.0, "superior": 6.0}  # tail ends this far before the choana
 
 
-def draw_phantom_params(seed: int = 0, **shape_params) -> dict[str, float]:
-    """The shape parameters of `make_nasal_phantom(seed, **shape_params)`.
+def draw_phantom_params(seed: int = 0, family: str = "standard", **shape_params) -> dict[str, float]:
+    """The shape parameters of `make_nasal_phantom(seed, family, **shape_params)`.
 
-    All of `PARAM_RANGES` is drawn, in its order, from `numpy.random.default_rng(seed)`; then the
-    given `shape_params` replace drawn values (so overriding one parameter leaves the others as
-    that seed draws them).
+    All of the family's ranges (`FAMILIES[family]`) are drawn, in their order, from
+    `numpy.random.default_rng(seed)` (the "wide" family redraws until `_passages_open`); then the given
+    `shape_params` replace drawn values (so overriding one parameter leaves the others as that seed draws them).
 
     Raises:
         TypeError: an unknown parameter name.
-        DataError: a non-finite or non-positive length (the septum deviation may be negative).
+        DataError: an unknown family, a non-finite or non-positive length (the septum deviation may be negative).
     """
-    unknown = sorted(set(shape_params) - set(PARAM_RANGES))
+    if family not in FAMILIES:
+        raise DataError(f"family: expected one of {sorted(FAMILIES)}, got {family!r}")
+    ranges = FAMILIES[family]
+    unknown = sorted(set(shape_params) - set(ranges))
     if unknown:
-        raise TypeError(f"shape_params: unknown parameter(s) {unknown}; expected some of {sorted(PARAM_RANGES)}")
+        raise TypeError(f"shape_params: unknown parameter(s) {unknown}; expected some of {sorted(ranges)}")
     rng = np.random.default_rng(seed)
-    params = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in PARAM_RANGES.items()}
+    for _ in range(200):
+        params = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in ranges.items()}
+        if family == "standard" or _passages_open(params):
+            break
+    else:  # pragma: no cover - the ranges leave most draws open
+        raise DataError(f"family {family!r}, seed {seed}: no open phantom in 200 draws")
     for k, v in shape_params.items():
         v = float(v)
-        if not np.isfinite(v) or (k != "septum_deviation_mm" and v <= 0):
+        if k == "septum_deviation_mm":
+            bad = not np.isfinite(v)
+        elif k in _NOT_LENGTHS:
+            bad = not np.isfinite(v) or v < 0
+        else:
+            bad = not np.isfinite(v) or v <= 0
+        if bad:
             raise DataError(f"shape_params[{k!r}]: expected a finite value > 0 mm, got {v}")
         params[k] = v
+    if "polyps" in params:
+        params["polyps"] = float(int(params["polyps"]))
     if params["nasopharynx_depth_mm"] >= params["depth_mm"] - 30.0:
         raise DataError(f"shape_params: nasopharynx_depth_mm ({params['nasopharynx_depth_mm']}) must be at least "
                         f"30 mm less than depth_mm ({params['depth_mm']})")
@@ -163,6 +242,10 @@ class _Shape:
         self.rz1 = 4.5
         self.vn1 = self.t2 + 0.5 + self.rx1
         self.zn1 = 5.5
+
+    def locate(self, points) -> np.ndarray:
+        """(N, 3) points placed by the undeformed profiles -> where the field has them (identity here)."""
+        return np.asarray(points, dtype=np.float64)
 
     # --- profiles (numpy broadcasting: y and z can be any broadcastable arrays)
     def septum_x(self, y, z):
@@ -254,10 +337,80 @@ class _Shape:
 
     def grid_bounds(self):
         p = self.p
-        xm = max(p["floor_halfwidth_mm"], self.Ax, self.vn0 + self.rx0, self.rph) + 2.5
-        lo = np.array([-xm, -2.5, self.z_bottom - 2.5])
-        hi = np.array([xm, self.L + 2.5, max(p["roof_height_mm"], self.z_np + self.Az) + 2.5])
+        pad = 2.5 + 2.0 * p.get("deform_mm", 0.0)  # a deformed wall moves by up to ~2x its RMS amplitude
+        xm = max(p["floor_halfwidth_mm"], self.Ax, self.vn0 + self.rx0, self.rph) + pad
+        lo = np.array([-xm, -pad, self.z_bottom - pad])
+        hi = np.array([xm, self.L + pad, max(p["roof_height_mm"], self.z_np + self.Az) + pad])
         return lo, hi
+
+
+class _DeformedShape(_Shape):
+    """`_Shape` with its field read at p + u(p): u a smooth random displacement (per axis, a sum of three
+    sinusoids of random direction and phase, wavelength `deform_wavelength_mm`, RMS amplitude `deform_mm`), seeded,
+    zero-mean; a non-rigid deformation of the whole wall."""
+
+    def __init__(self, p: dict[str, float], seed: int):
+        super().__init__(p)
+        rng = np.random.default_rng([int(seed), 0xDEF0])
+        k = 2.0 * np.pi / p["deform_wavelength_mm"]
+        dirs = rng.normal(size=(3, 3, 3))
+        self._waves = k * dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (axis, term, xyz)
+        self._phases = rng.uniform(0.0, 2.0 * np.pi, size=(3, 3))
+        self._amp = p["deform_mm"] * np.sqrt(2.0 / 3.0)  # RMS of each axis' displacement = deform_mm
+
+    def _displacement(self, x, y, z) -> list:
+        out = []
+        for axis in range(3):
+            u = 0.0
+            for (wx, wy, wz), ph in zip(self._waves[axis], self._phases[axis]):
+                u = u + np.sin(wx * x + wy * y + wz * z + ph)
+            out.append(self._amp * u)
+        return out
+
+    def field(self, x, y, z):
+        u = self._displacement(x, y, z)
+        return super().field(x + u[0], y + u[1], z + u[2])
+
+    def locate(self, points) -> np.ndarray:
+        """The deformed position p of undeformed points q: p + u(p) = q, by fixed-point iteration (u is smooth
+        and |grad u| < 1 for the drawn amplitudes and wavelengths, so it converges)."""
+        q = np.asarray(points, dtype=np.float64)
+        p = q.copy()
+        for _ in range(8):
+            u = self._displacement(p[..., 0], p[..., 1], p[..., 2])
+            p = q - np.stack(u, axis=-1)
+        return p
+
+
+def _add_polyps(f: np.ndarray, axes, voxel_mm: float, n: int, seed: int) -> tuple[np.ndarray, list[dict]]:
+    """Tissue blobs on the wall: `n` spheres centred in the air 0.3-0.8 mm (1.5 voxels) from the wall, radius drawn in
+    1.0-3.5 mm and capped at 0.6 x the local lumen half-width (the largest clearance within 6 mm), so a polyp
+    narrows a passage but never closes it. Returns the air field (negative in the air) and the polyps."""
+    if n <= 0:
+        return f, []
+    rng = np.random.default_rng([int(seed), 0x9017])
+    inside = f < 0.0
+    edt = ndimage.distance_transform_edt(inside, sampling=voxel_mm)
+    half_width = ndimage.maximum_filter(edt, size=max(3, int(round(12.0 / voxel_mm)) | 1))
+    ys = axes[1]
+    ny = len(ys)
+    band = max(0.8, 1.5 * voxel_mm)  # the first voxels inside the air on a coarse grid
+    candidates = np.argwhere((edt > 0.3) & (edt < band) & (np.arange(ny)[None, :, None] > int(ny * 0.15))
+                             & (np.arange(ny)[None, :, None] < int(ny * 0.9)))
+    if len(candidates) == 0:
+        return f, []
+    out = f.copy()
+    X, Y, Z = (a.reshape([-1 if i == j else 1 for j in range(3)]) for i, a in enumerate(axes))
+    polyps = []
+    for idx in candidates[rng.choice(len(candidates), size=min(n, len(candidates)), replace=False)]:
+        c = np.array([axes[i][idx[i]] for i in range(3)])
+        r = float(min(rng.uniform(1.0, 3.5), 0.6 * half_width[tuple(idx)]))
+        if r < 0.5:
+            continue
+        blob = np.sqrt((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2) - r
+        out = _smax(out, -blob, 0.5)
+        polyps.append({"centre_mm": c.tolist(), "radius_mm": r})
+    return out, polyps
 
 
 def _voxel_field(shape: _Shape, voxel_mm: float, open_nostrils: bool):
@@ -316,8 +469,8 @@ def _centreline(shape: _Shape, inside: np.ndarray, lo: np.ndarray, voxel_mm: flo
     # keep the path in its own passage in front of the choana
     other = (side * xs[:, None, None] < -0.5) & (ys[None, :, None] < shape.yc - 2.0)
     cost = np.where(np.broadcast_to(other, cost.shape), np.inf, cost)
-    start = np.array([side * shape.vn0, max(2.5, lo[1] + 3.0), shape.zn0])
-    end = np.array([0.0, shape.y_np, shape.z_np])
+    start = shape.locate(np.array([side * shape.vn0, max(2.5, lo[1] + 3.0), shape.zn0]))
+    end = shape.locate(np.array([0.0, shape.y_np, shape.z_np]))
 
     def _index(pt):
         idx = np.round((pt - lo) / step).astype(int)
@@ -362,7 +515,7 @@ def _landmarks(mesh: trimesh.Trimesh, shape: _Shape, query: SurfaceQuery) -> dic
     rays["nasopharynx_roof"] = ([0.0, shape.y_np, shape.z_np], [0.0, 0.3, 1.0])
     rays["nasopharynx_posterior"] = ([0.0, shape.y_np, shape.z_np], [0.0, 1.0, 0.0])
     names = list(rays)
-    origins = np.array([rays[k][0] for k in names], dtype=np.float64)
+    origins = shape.locate(np.array([rays[k][0] for k in names], dtype=np.float64))
     dirs = np.array([rays[k][1] for k in names], dtype=np.float64)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     locs, idx_ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
@@ -432,7 +585,8 @@ def _structures(shape: _Shape) -> dict[str, trimesh.Trimesh]:
 
 
 def make_nasal_phantom(seed: int = 0, *, voxel_mm: float = 0.5, smooth_iterations: int = 10,
-                       open_nostrils: bool = False, side: str = "right", **shape_params) -> Anatomy:
+                       open_nostrils: bool = False, side: str = "right", family: str = "standard",
+                       **shape_params) -> Anatomy:
     """Generate a seeded nasal-airway phantom (see the module docstring).
 
     Args:
@@ -442,7 +596,9 @@ def make_nasal_phantom(seed: int = 0, *, voxel_mm: float = 0.5, smooth_iteration
         smooth_iterations: Taubin smoothing iterations after marching cubes (0 = none).
         open_nostrils: leave the nostrils open (the airway is then not watertight).
         side: the passage of `centreline_mm`, "right" or "left" (both are in `centrelines_mm`).
-        **shape_params: override any of `PARAM_RANGES` (mm).
+        family: "standard" (`PARAM_RANGES`, the default patients) or "wide" (`WIDE_PARAM_RANGES`: wider shapes,
+            a global size, a non-rigid deformation and polyps; named "phantom-wide-seed<seed>").
+        **shape_params: override any of the family's ranges (mm).
 
     Returns:
         An `Anatomy` named "phantom-seed<seed>", model frame (LPS), mm, airway normals into the
@@ -460,9 +616,10 @@ def make_nasal_phantom(seed: int = 0, *, voxel_mm: float = 0.5, smooth_iteration
         raise DataError(f"voxel_mm: expected 0.25 <= voxel_mm <= 1.0 mm, got {voxel_mm}")
     if side not in ("right", "left"):
         raise DataError(f"side: expected 'right' or 'left', got {side!r}")
-    params = draw_phantom_params(seed, **shape_params)
-    shape = _Shape(params)
-    f, lo, _ = _voxel_field(shape, float(voxel_mm), open_nostrils)
+    params = draw_phantom_params(seed, family=family, **shape_params)
+    shape = _DeformedShape(params, seed) if params.get("deform_mm", 0.0) > 0 else _Shape(params)
+    f, lo, axes = _voxel_field(shape, float(voxel_mm), open_nostrils)
+    f, polyps = _add_polyps(f, axes, float(voxel_mm), int(params.get("polyps", 0)), seed)
     mesh = _mesh_from_field(f, lo, float(voxel_mm), int(smooth_iterations))
     if not mesh.is_watertight:
         mesh = _orient_open_mesh(mesh, shape)
@@ -472,6 +629,14 @@ def make_nasal_phantom(seed: int = 0, *, voxel_mm: float = 0.5, smooth_iteration
                    for s, name in ((-1.0, "right"), (1.0, "left"))}
     landmarks = _landmarks(mesh, shape, query)
     structures = _structures(shape)
+    scale = float(params.get("scale", 1.0))
+    if scale != 1.0:  # the whole patient larger or smaller, about the model origin
+        mesh.apply_scale(scale)
+        for m in structures.values():
+            m.apply_scale(scale)
+        landmarks = {k: v * scale for k, v in landmarks.items()}
+        centrelines = {k: c * scale for k, c in centrelines.items()}
+        query = SurfaceQuery(mesh)
     notes = [
         "synthetic parametric phantom (not a patient scan): implicit field -> marching cubes -> Taubin smoothing",
         "nostrils open" if open_nostrils else "nostrils capped at y = 0 so the airway is watertight; no external nose or face",
@@ -483,20 +648,22 @@ def make_nasal_phantom(seed: int = 0, *, voxel_mm: float = 0.5, smooth_iteration
     meta = {
         "generator": "endoar.anatomy.phantom.make_nasal_phantom",
         "seed": int(seed),
+        "family": family,
+        "polyps": polyps,
         "voxel_mm": float(voxel_mm),
         "smooth_iterations": int(smooth_iterations),
         "open_nostrils": bool(open_nostrils),
         "params": params,
-        "choana_y_mm": float(shape.yc),
-        "nasopharynx_centre_mm": [0.0, float(shape.y_np), float(shape.z_np)],
-        "turbinates_mm": {k: {"z": v[0], "half_height": v[1], "gap": v[2], "head_y": v[3]}
-                          for k, v in shape.turb.items()},
+        "choana_y_mm": float(shape.yc * scale),
+        "nasopharynx_centre_mm": [0.0, float(shape.y_np * scale), float(shape.z_np * scale)],
+        "turbinates_mm": {k: {"z": v[0] * scale, "half_height": v[1] * scale, "gap": v[2] * scale,
+                              "head_y": v[3] * scale} for k, v in shape.turb.items()},
         "centreline_clearance_mm": {k: [float(d.min()), float(d.max())]
                                     for k, d in ((k, query.closest(c)[1]) for k, c in centrelines.items())},
     }
     logger.debug("phantom seed %d: %d faces in %.2f s", seed, len(mesh.faces), time.perf_counter() - t0)
     return Anatomy(
-        name=f"phantom-seed{seed}",
+        name=f"phantom-seed{seed}" if family == "standard" else f"phantom-{family}-seed{seed}",
         airway=mesh,
         structures=structures,
         landmarks_mm=landmarks,

@@ -17,7 +17,13 @@ JSON_OPT = typer.Option(False, "--json", help="Print exactly one JSON object on 
 
 class Scene(str, Enum):
     nasal = "nasal"
+    nasal_wide = "nasal-wide"
     iladder = "iladder"
+
+
+class Appearance(str, Enum):
+    standard = "standard"
+    random = "random"
 
 
 class Style(str, Enum):
@@ -50,7 +56,8 @@ def parse_size(spec: str, lo: int = 8, hi: int = 4096) -> tuple[int, int]:
 
 @app.command("dataset")
 def dataset(
-    scene: Scene = typer.Option(Scene.nasal, "--scene", help="nasal (parametric phantom) or iladder (CT-derived airway)."),
+    scene: Scene = typer.Option(Scene.nasal, "--scene", help="nasal (parametric phantom), nasal-wide (the wide family: "
+                                "wider shapes, size, deformation, polyps) or iladder (CT-derived airway)."),
     frames: int = typer.Option(..., "--frames", min=1, max=100_000, help="Number of frames (the thesis used 3,600)."),
     out: Path = typer.Option(..., "--out", help="Output folder (created; an earlier dataset there is replaced)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the trajectory, texture and noise."),
@@ -60,6 +67,9 @@ def dataset(
     backend: Backend = typer.Option(Backend.auto, "--backend", help="auto (GL, else ray casting), gl or raycast."),
     normals: bool = typer.Option(False, "--normals", help="Also write normals/ (uint16 PNG)."),
     ids: bool = typer.Option(False, "--ids", help="Also write ids/ (uint16 PNG, id + 1)."),
+    appearance: Appearance = typer.Option(Appearance.standard, "--appearance",
+                                          help="standard (default scope and style) or random (a seeded LED layout "
+                                               "and endoscopic style from a wide family)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -72,7 +82,7 @@ def dataset(
 
     result = write_dataset(
         scene.value, frames, out, seed=seed, workers=workers, size=(w, h), progress=progress,
-        phantom_seed=phantom_seed, backend=backend.value, normals=normals, ids=ids,
+        phantom_seed=phantom_seed, backend=backend.value, normals=normals, ids=ids, appearance=appearance.value,
     )
     emit(result, as_json, title="twin dataset")
 

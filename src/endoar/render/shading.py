@@ -306,6 +306,48 @@ class EndoscopicStyle:
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
+    @classmethod
+    def randomised(cls, seed: int) -> "EndoscopicStyle":
+        """A style drawn from a wide family around the default (issue 12: appearance randomisation), seeded.
+
+        Drawn: the mucosa's colours (one log-normal tint for the whole palette, sigma 0.25 per channel, plus a
+        smaller one per colour), texture scale, vessel density / contrast and grain, the light's colour, the
+        interreflection, specular, shininess and sheen, vignetting, a fibre honeycomb (15 % of draws), defocus
+        and motion blur, chromatic aberration, the auto-exposure target, shot and read noise (x 0.3-4), the tone
+        knee, highlight desaturation and gamma, JPEG quality (none in 10 % of draws). The light's fall-off stays
+        physical (1 / r^2, the lights at the tip): the one cue every real endoscope shares.
+        """
+        rng = np.random.default_rng([int(seed), 0xA77E])
+        base = cls()
+        tint = np.exp(rng.normal(0.0, 0.25, 3))
+
+        def colour(rgb):
+            return tuple(float(v) for v in np.clip(np.asarray(rgb) * tint * np.exp(rng.normal(0.0, 0.08, 3)), 0.005, 0.95))
+
+        def log_uniform(lo, hi):
+            return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+        jpeg_lo = int(rng.integers(30, 75))
+        return cls(
+            texture_period_mm=float(rng.uniform(10.0, 24.0)),
+            mucosa_rgb=colour(base.mucosa_rgb), pale_rgb=colour(base.pale_rgb), red_rgb=colour(base.red_rgb),
+            vessel_rgb=colour(base.vessel_rgb),
+            vessel_strength=float(rng.uniform(0.0, 1.2)), grain=float(rng.uniform(0.02, 0.12)),
+            light_rgb=(1.0, float(rng.uniform(0.9, 1.0)), float(rng.uniform(0.8, 1.0))),
+            interreflection=float(rng.uniform(0.0, 0.6)), specular=float(rng.uniform(0.3, 3.0)),
+            shininess=log_uniform(40.0, 400.0), sheen=float(rng.uniform(0.0, 0.2)),
+            field_stop=float(rng.uniform(0.9, 1.0)), vignetting=float(rng.uniform(0.2, 0.7)),
+            honeycomb=float(rng.uniform(0.1, 0.4)) if rng.uniform() < 0.15 else 0.0,
+            defocus_sigma_px=float(rng.uniform(0.3, 1.8)), motion_blur_px=float(rng.uniform(0.0, 2.5)),
+            motion_blur_angle_deg=float(rng.uniform(0.0, 180.0)),
+            chromatic_aberration_px=float(rng.uniform(0.0, 1.2)), hue_jitter_deg=4.0,
+            exposure_target=float(rng.uniform(0.07, 0.25)),
+            shot_noise=base.shot_noise * log_uniform(0.3, 4.0), read_noise=base.read_noise * log_uniform(0.3, 4.0),
+            tone_knee=float(rng.uniform(0.6, 0.9)), highlight_desaturation=float(rng.uniform(0.3, 0.9)),
+            gamma=float(rng.uniform(1.8, 2.6)),
+            jpeg_quality=None if rng.uniform() < 0.1 else (jpeg_lo, jpeg_lo + 20),
+        )
+
 
 @functools.lru_cache(maxsize=4)
 def make_mucosa_texture(seed: int = 0, size: int = 1024, period_mm: float = 16.0, style_key: tuple = ()) -> tuple[np.ndarray, np.ndarray]:

@@ -186,9 +186,23 @@ def _build_scene(config: dict):
     anatomy = config.get("anatomy")
     if anatomy is None:
         anatomy = load_scene_anatomy(config["scene"], config["phantom_seed"])
-    scope = VirtualEndoscope.default(image_size=tuple(config["size"]))
-    options = {"implementation": config["implementation"]} if config.get("implementation", "fast") != "fast" else {}
+    scope, options = _scope_and_style(config)
+    if config.get("implementation", "fast") != "fast":
+        options["implementation"] = config["implementation"]
     return TwinScene(anatomy, scope, backend=config["backend"], seed=config["seed"], **options)
+
+
+def _scope_and_style(config: dict):
+    """The virtual scope and renderer options of a dataset: the default scope and style ("standard"), or a seeded
+    LED layout (`VirtualEndoscope.with_random_lights`) and style (`EndoscopicStyle.randomised`) ("random")."""
+    from endoar.twin.endoscope import VirtualEndoscope
+
+    scope = VirtualEndoscope.default(image_size=tuple(config["size"]))
+    if config.get("appearance", "standard") == "standard":
+        return scope, {}
+    from endoar.render.shading import EndoscopicStyle
+
+    return scope.with_random_lights(config["seed"]), {"endoscopic": EndoscopicStyle.randomised(config["seed"])}
 
 
 class _FrameWriter:
@@ -307,6 +321,7 @@ def write_dataset(
     start_method: str = "spawn",
     scene_factory=None,
     implementation: str = "fast",
+    appearance: str = "standard",
 ) -> dict:
     """Render a seeded dataset into `out_dir` (layout: module docstring, docs/dataset_format.md).
 
@@ -331,6 +346,8 @@ def write_dataset(
             frame_index, styles)`, `anatomy`, `endoscope`, `backend` (tests, custom scenes).
         implementation: "fast" or "reference" (the renderer's per-frame code and PNG settings as
             before the fast path; same pixels, slower: bench/bench_render.py compares them).
+        appearance: "standard" (the default scope and endoscopic style) or "random" (a seeded LED layout and
+            endoscopic style drawn from a wide family: `_scope_and_style`; recorded in index.json).
 
     Returns:
         {"frames", "frames_per_s", "out", "seconds", "backend"}: frames/s over the whole call
@@ -341,6 +358,7 @@ def write_dataset(
         ValueError: bad counts or sizes.
     """
     t_start = time.perf_counter()
+    from endoar.render.shading import EndoscopicStyle
     from endoar.twin.scene import SCENES, load_scene_anatomy
 
     if scene_factory is None and scene_name not in SCENES:
@@ -357,6 +375,8 @@ def write_dataset(
             raise ValueError(f"styles: expected names from {_STYLES}, got {st!r}")
     if implementation not in ("fast", "reference"):
         raise ValueError(f"implementation: expected 'fast' or 'reference', got {implementation!r}")
+    if appearance not in ("standard", "random"):
+        raise ValueError(f"appearance: expected 'standard' or 'random', got {appearance!r}")
     w, h = _parse_size(size)
     pseed = int(seed if phantom_seed is None else phantom_seed)
     out = Path(out_dir)
@@ -368,7 +388,7 @@ def write_dataset(
         "scene": scene_name, "seed": int(seed), "phantom_seed": pseed, "backend": backend, "size": [w, h],
         "styles": list(styles), "normals": bool(normals), "ids": bool(ids), "out": str(out),
         "scene_factory": scene_factory, "log_level": logging.getLogger("endoar").getEffectiveLevel(),
-        "implementation": implementation,
+        "implementation": implementation, "appearance": appearance,
     }
     if workers == 1:
         main_scene = _build_scene(config)
@@ -383,10 +403,8 @@ def write_dataset(
             if close:
                 close()
         else:
-            from endoar.twin.endoscope import VirtualEndoscope
-
             anatomy = load_scene_anatomy(scene_name, pseed)
-            endoscope = VirtualEndoscope.default(image_size=(w, h))
+            endoscope, _ = _scope_and_style(config)
             # a fresh copy drops cached query structures, so the pickle stays small
             config["anatomy"] = anatomy.replace() if hasattr(anatomy, "replace") else anatomy
     traj, traj_settings = dataset_trajectory(anatomy, n, seed=int(seed), rate_hz=rate_hz,
@@ -443,7 +461,9 @@ def write_dataset(
         "scene": scene_name,
         "anatomy": getattr(anatomy, "name", scene_name),
         "seed": int(seed),
-        "phantom_seed": pseed if scene_name == "nasal" else None,
+        "phantom_seed": pseed if scene_name != "iladder" else None,
+        "appearance": appearance,
+        "endoscopic_style": _scope_and_style(config)[1].get("endoscopic", EndoscopicStyle()).to_dict(),
         "n_frames": n,
         "image_size": [w, h],
         "styles": list(styles),

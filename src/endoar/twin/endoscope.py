@@ -103,6 +103,18 @@ class VirtualEndoscope:
         """
         return cls(camera=CameraModel.from_fov(fov_deg, image_size=tuple(image_size), dist=dist), far_mm=far_mm)
 
+    def with_random_lights(self, seed: int) -> "VirtualEndoscope":
+        """The same scope with a seeded LED layout (issue 12: light randomisation): 1, 2 or 3 point lights
+        (probabilities 0.2, 0.6, 0.2) evenly spaced from a random angle on a circle of radius 1-2.5 mm around the
+        lens, up to 0.3 mm in front of or behind the lens plane."""
+        rng = np.random.default_rng([int(seed), 0x11E7])
+        n = int(rng.choice([1, 2, 3], p=[0.2, 0.6, 0.2]))
+        radius = rng.uniform(1.0, 2.5)
+        angles = rng.uniform(0.0, 2.0 * np.pi) + 2.0 * np.pi * np.arange(n) / n
+        lights = np.stack([radius * np.cos(angles), radius * np.sin(angles), rng.uniform(-0.3, 0.3, n)], axis=1)
+        return VirtualEndoscope(camera=self.camera, light_offsets_mm=lights, sensor_from_camera=self.sensor_from_camera,
+                                near_mm=self.near_mm, far_mm=self.far_mm, name=self.name)
+
     def with_image_size(self, image_size) -> "VirtualEndoscope":
         """The same scope imaged at another resolution (`CameraModel.scaled`)."""
         return VirtualEndoscope(

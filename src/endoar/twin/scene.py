@@ -29,7 +29,7 @@ __all__ = ["TwinFrame", "TwinScene", "SCENES", "load_scene_anatomy"]
 logger = logging.getLogger(__name__)
 
 #: Scene names `TwinScene.named` / the dataset writer accept.
-SCENES = ("nasal", "iladder")
+SCENES = ("nasal", "nasal-wide", "iladder")
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,7 +83,8 @@ def load_scene_anatomy(scene: str, phantom_seed: int = 0):
     """The anatomy of a named scene, cached per process (anatomies are immutable).
 
     Args:
-        scene: "nasal" (parametric phantom of `phantom_seed`) or "iladder" (the real airway).
+        scene: "nasal" (parametric phantom of `phantom_seed`), "nasal-wide" (the wide family's phantom of
+            `phantom_seed`: wider shapes, size, deformation, polyps) or "iladder" (the CT airway).
         phantom_seed: seed of the nasal phantom (ignored for "iladder").
 
     Raises:
@@ -93,6 +94,10 @@ def load_scene_anatomy(scene: str, phantom_seed: int = 0):
         from endoar.anatomy import make_nasal_phantom
 
         return make_nasal_phantom(seed=int(phantom_seed))
+    if scene == "nasal-wide":
+        from endoar.anatomy import make_nasal_phantom
+
+        return make_nasal_phantom(seed=int(phantom_seed), family="wide")
     if scene == "iladder":
         from endoar.anatomy import load_iladder
 
@@ -194,9 +199,14 @@ class TwinScene:
 
     @classmethod
     def named(cls, scene: str, seed: int = 0, **kwargs) -> "TwinScene":
-        """`nasal` or `iladder` by name (the dataset writer's entry)."""
+        """`nasal`, `nasal-wide` or `iladder` by name (the dataset writer's entry)."""
         if scene == "nasal":
             return cls.nasal(seed=seed, **kwargs)
+        if scene == "nasal-wide":
+            pseed = kwargs.pop("phantom_seed", None)
+            anatomy = load_scene_anatomy("nasal-wide", int(seed if pseed is None else pseed))
+            scope = kwargs.pop("endoscope", None) or VirtualEndoscope.default(image_size=kwargs.pop("image_size", (256, 256)))
+            return cls(anatomy, scope, seed=seed, **kwargs)
         if scene == "iladder":
             kwargs.pop("phantom_seed", None)
             return cls.iladder(seed=seed, **kwargs)
