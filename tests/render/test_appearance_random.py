@@ -19,12 +19,12 @@ def test_randomised_styles_are_seeded_and_spread():
     styles = [EndoscopicStyle.randomised(s) for s in range(60)]
     assert len({s.mucosa_rgb for s in styles}) == 60
     targets = np.array([s.exposure_target for s in styles])
-    assert targets.min() >= 0.07 and targets.max() <= 0.25 and targets.std() > 0.03
+    assert targets.min() >= 0.08 and targets.max() <= 0.3 and targets.std() > 0.03
     assert any(s.honeycomb > 0 for s in styles) and any(s.honeycomb == 0 for s in styles)
     assert any(s.jpeg_quality is None for s in styles)
     for s in styles:
         assert all(0.0 < c < 1.0 for c in s.mucosa_rgb + s.vessel_rgb)
-        assert 1.8 <= s.gamma <= 2.6 and 0.0 <= s.vessel_strength <= 1.2
+        assert 1.8 <= s.gamma <= 2.6 and 0.0 <= s.vessel_strength <= 1.2 and 0.0 <= s.grain <= 0.08
         assert s.light_power_mm2 == EndoscopicStyle().light_power_mm2  # the fall-off stays physical
 
 

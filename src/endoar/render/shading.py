@@ -311,9 +311,11 @@ class EndoscopicStyle:
         """A style drawn from a wide family around the default (issue 12: appearance randomisation), seeded.
 
         Drawn: the mucosa's colours (one log-normal tint for the whole palette, sigma 0.25 per channel, plus a
-        smaller one per colour), texture scale, vessel density / contrast and grain, the light's colour, the
+        smaller one per colour), how much the pale and red patches differ from the base colour (10-100 % of the
+        default's contrast: real mucosa is often smooth, so the brightness is mostly shading), texture scale,
+        vessel density / contrast and grain, the light's colour, the
         interreflection, specular, shininess and sheen, vignetting, a fibre honeycomb (15 % of draws), defocus
-        and motion blur, chromatic aberration, the auto-exposure target, shot and read noise (x 0.3-4), the tone
+        and motion blur, chromatic aberration, the auto-exposure target, shot and read noise (x 0.2-3), the tone
         knee, highlight desaturation and gamma, JPEG quality (none in 10 % of draws). The light's fall-off stays
         physical (1 / r^2, the lights at the tip): the one cue every real endoscope shares.
         """
@@ -328,21 +330,27 @@ class EndoscopicStyle:
             return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
         jpeg_lo = int(rng.integers(30, 75))
+        mucosa = np.asarray(base.mucosa_rgb)
+        contrast = rng.uniform(0.1, 1.0)
+
+        def patch(rgb):  # a patch colour `contrast` of the way from the base colour to the default's
+            return colour(mucosa + contrast * (np.asarray(rgb) - mucosa))
+
         return cls(
             texture_period_mm=float(rng.uniform(10.0, 24.0)),
-            mucosa_rgb=colour(base.mucosa_rgb), pale_rgb=colour(base.pale_rgb), red_rgb=colour(base.red_rgb),
+            mucosa_rgb=colour(mucosa), pale_rgb=patch(base.pale_rgb), red_rgb=patch(base.red_rgb),
             vessel_rgb=colour(base.vessel_rgb),
-            vessel_strength=float(rng.uniform(0.0, 1.2)), grain=float(rng.uniform(0.02, 0.12)),
+            vessel_strength=float(rng.uniform(0.0, 1.2)), grain=float(rng.uniform(0.0, 0.08)),
             light_rgb=(1.0, float(rng.uniform(0.9, 1.0)), float(rng.uniform(0.8, 1.0))),
             interreflection=float(rng.uniform(0.0, 0.6)), specular=float(rng.uniform(0.3, 3.0)),
             shininess=log_uniform(40.0, 400.0), sheen=float(rng.uniform(0.0, 0.2)),
             field_stop=float(rng.uniform(0.9, 1.0)), vignetting=float(rng.uniform(0.2, 0.7)),
             honeycomb=float(rng.uniform(0.1, 0.4)) if rng.uniform() < 0.15 else 0.0,
-            defocus_sigma_px=float(rng.uniform(0.3, 1.8)), motion_blur_px=float(rng.uniform(0.0, 2.5)),
+            defocus_sigma_px=float(rng.uniform(0.3, 1.5)), motion_blur_px=float(rng.uniform(0.0, 2.5)),
             motion_blur_angle_deg=float(rng.uniform(0.0, 180.0)),
             chromatic_aberration_px=float(rng.uniform(0.0, 1.2)), hue_jitter_deg=4.0,
-            exposure_target=float(rng.uniform(0.07, 0.25)),
-            shot_noise=base.shot_noise * log_uniform(0.3, 4.0), read_noise=base.read_noise * log_uniform(0.3, 4.0),
+            exposure_target=float(rng.uniform(0.08, 0.3)),
+            shot_noise=base.shot_noise * log_uniform(0.2, 3.0), read_noise=base.read_noise * log_uniform(0.2, 3.0),
             tone_knee=float(rng.uniform(0.6, 0.9)), highlight_desaturation=float(rng.uniform(0.3, 0.9)),
             gamma=float(rng.uniform(1.8, 2.6)),
             jpeg_quality=None if rng.uniform() < 0.1 else (jpeg_lo, jpeg_lo + 20),
