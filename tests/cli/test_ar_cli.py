@@ -59,3 +59,23 @@ def test_feature_ar_live_records_and_serves_slicer(capsys, tmp_path):
     airway = trimesh.load(tmp_path / "m" / "airway.stl")
     assert len(data["meshes"]) >= 3 and airway.bounds[1][1] - airway.bounds[0][1] > 50.0  # 60-80 mm deep, mm
     assert main(["ar", "live", "--record", str(rec), "--json"]) == 2  # never overwrites a recording
+
+
+def test_feature_ar_live_on_the_estimated_calibration(capsys):
+    """--calibration estimated: the chain runs on `twin_workflow.calibrate_twin`'s estimates (labelled so);
+    the default stays the twin's truth, labelled "true"."""
+    args = ["ar", "live", "--path", "oracle", "--duration", "1.0", "--rate", "10", "--size", "64x64", "--json"]
+    assert main([*args, "--calibration", "estimated"]) == 0
+    out, err = capsys.readouterr()
+    data = json.loads(out)
+    assert data["calibration_source"] == "estimated" and data["compensation"] == "estimated"
+    assert data["calibration"] == {"handeye": "estimated", "registration": "estimated", "camera": "estimated"}
+    summary = data["calibration_summary"]
+    assert abs(summary["latency"]["estimate_ms"] - 80.0) < 5.0 and summary["registration"]["fre_mm"] < 2.0
+    assert data["n_annotations"] == 1 and data["annotation_rpe_mm"] < 1.5  # estimated hand-eye, lens, latency
+    assert main([*args]) == 0
+    data = json.loads(capsys.readouterr()[0])
+    assert data["calibration_source"] == "true" and data["calibration_summary"] is None
+    assert data["calibration"] == {"handeye": "true", "registration": "true", "camera": "true"}
+    assert main([*args, "--calibration", "guessed"]) == 2
+    assert "--calibration" in capsys.readouterr()[1]

@@ -276,3 +276,16 @@ def test_feature_threaded_run_from_the_video_file(scene, traj, recording):
             for v in views if v.ok and v.t_ns - views[0].t_ns >= 0.1e9 - 1]
     print(f"threaded annotation error: median {np.median(errs):.3f} px, max {np.max(errs):.3f} px")
     assert len(errs) >= 3 and max(errs) < 1.0  # px
+
+
+def test_smoke_describe_names_the_tracker(scene, traj, recording, em_samples):
+    """`describe` says what the pose comes from ("em-sim", "igtl", "ndi", "replay"), never the twin's truth."""
+    from endoar.pipeline.build import pose_source_of
+
+    sim = _em(scene, traj, latency_s=0.0)
+    assert pose_source_of(sim) == "em-sim" and pose_source_of(None) == "none" and pose_source_of([]) == "tracker"
+    d = _runner(scene, recording[1], tracker=sim).describe
+    assert d["pose_source"] == "em-sim" and d["calibration"]["handeye"] == "given"
+    assert d["display_size"] == list(SIZE) and d["depth_size"] == list(SIZE) and d["video_latency"] is None
+    d = _runner(scene, recording[1], estimator=None, pose_source="igtl", depth_source="none").describe
+    assert d["pose_source"] == "igtl" and d["depth_source"] == "none" and d["depth_size"] is None

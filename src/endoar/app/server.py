@@ -4,10 +4,12 @@ Endpoints (JSON unless said otherwise):
 
 - ``GET /``: the page (static/index.html); ``/static/*``: its script and style sheet.
 - ``GET /api/state``: annotations, tracking status, pose age, latency, fps, warnings, layers, limits; what the
-  chain runs on (``depth_source`` e.g. "fused", ``pose_source`` "em", ``depth_label``, ``pose_label``,
-  ``chain``, ``calibration``; latencies and pose ages labelled, ``latency_label`` "modelled" on the twin) and
-  the twin's truth (``annotation_error_mm`` per annotation, ``annotation_error_max_mm``, ``truth_projected``,
-  ``pose_error_mm``, ``true_tip_world_mm``) - `LiveSession.state`.
+  chain runs on (``depth_source`` e.g. "fused", ``pose_source`` "em" on the twin, "igtl" / "ndi" / "replay" /
+  "em-sim" on devices, ``depth_label``, ``pose_label``, ``chain``, ``calibration``; latencies and pose ages
+  labelled, ``latency_label`` "modelled" on the twin, "measured" on devices), ``sources`` (on devices: each
+  source's status, items and error; null on the twin) and the twin's truth (``truth_available``;
+  ``annotation_error_mm`` per annotation, ``annotation_error_max_mm``, ``truth_projected``, ``pose_error_mm``,
+  ``true_tip_world_mm``: empty or null on devices, never made up) - `LiveSession.state`.
 - ``GET /api/annotations``: every annotation in full (with its drag samples and source pose).
 - ``POST /api/annotations``: ``{"u": .., "v": .., "frame": n?, "label": ""?}`` places a point,
   ``{"points": [[u, v], ...], "frames": [n, ...]?}`` a polyline (raw image pixels); 400 where the
@@ -17,7 +19,8 @@ Endpoints (JSON unless said otherwise):
 - ``POST /api/layers``: ``{"annotations": bool, "structures": bool, "path": bool, "hud": bool, "truth": bool}``
   (any subset; "truth": the twin's ground truth of each annotation drawn beside endoar's, off by default).
 - ``POST /api/pause`` ``{"paused": bool}``.
-- ``GET /api/triplanar/{axial|coronal|sagittal}.png``: slices through the tip (cached ~1 s).
+- ``GET /api/triplanar/{axial|coronal|sagittal}.png``: slices through the tip (cached ~1 s); 404 without a
+  volume (devices without a plan).
 - ``GET /api/frame.jpg``: the latest augmented frame (its own MIME type).
 - ``WS /ws``: the server pushes ``{"type": "frame", "frame": n, "mime": .., "data": base64, "state": {...}}``,
   latest frame only: a slow client skips frames, nothing queues.
@@ -459,7 +462,11 @@ def create_app(session: LiveSession, *, host: str = "127.0.0.1", token: str | No
     def triplanar(view: str):
         if view not in TRIPLANAR:
             raise HTTPException(status_code=404, detail=f"view: expected one of {list(TRIPLANAR)}, got {view[:40]!r}")
-        return Response(session.triplanar_png()[view], media_type="image/png", headers={"Cache-Control": "no-store"})
+        try:
+            pngs = session.triplanar_png()
+        except DataError as exc:  # a session on devices without a plan: no volume
+            raise HTTPException(status_code=404, detail=str(exc)) from None
+        return Response(pngs[view], media_type="image/png", headers={"Cache-Control": "no-store"})
 
     @app.get("/api/frame.jpg")
     def frame():

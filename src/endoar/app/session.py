@@ -7,7 +7,7 @@ runner starts from the first pose with the same `AnnotationStore`):
 - pose: a simulated EM tracker (`SimulatedEMTracker`: Aurora-like noise, 80 ms latency) through the
   *calibrated* hand-eye, the *estimated* phantom registration and the *estimated* tracker latency, and the
   *calibrated* camera, from the twin calibration workflow (`endoar.experiments.twin_workflow`:
-  `calibrate_scope`, `calibrate_pointer`, `register_phantom`). The calibration runs once at start-up (seconds;
+  `calibrate_twin`: scope, pointer, phantom registration). The calibration runs once at start-up (seconds;
   logged, cached per process: `twin_calibration`); nothing of the twin's truth reaches the chain.
 - depth: a depth network ("fused" by default; "thesis", "raw"), or "oracle" (the twin's true depth plus
   0.1 mm noise: tests about something else than depth, and when no weights exist - the page then says so).
@@ -22,6 +22,15 @@ frame it was made on (`twin_workflow.true_points`). In every frame the error of 
 plane, thesis eq. 2.24, as `twin_workflow.fly_through`); the truth layer (off by default: the view shows what
 endoar would show on a patient) draws a green ring around each true point: its offset from endoar's marker is
 the error.
+
+Devices (`LiveSession.from_devices`, `endoar serve --video ... --tracker ...`): the chain is
+`endoar.pipeline.build.device_runner`, the one `ar run` builds (same flags, `endoar.cli.ar.open_devices`), on the
+wall clock with its own threads (sources, chain, depth worker, sinks); the session is one of its sinks and each
+step shows the newest processed frame (nothing queues). The state says the tracker (`pose_source`: "igtl",
+"replay", "ndi", "em-sim"), the depth and each source's status (`sources`: a video that ended, a tracker that
+failed); latencies are measured. There is no truth: the truth keys are null or empty (`truth_available`
+false), never a made-up figure; a tracker that drops out shows as a STALE / MISSING pose (the stale banner,
+clicks refused), never as an error of the server.
 
 Clock: the chain runs on the runner's simulated clock (deterministic; latencies and pose ages are modelled,
 labelled so). The background loop advances one video frame per tick and paces the ticks at `fps` on the
@@ -57,8 +66,10 @@ import numpy as np
 from endoar.ar.annotations import Annotation, AnnotationStore, resample_polyline
 from endoar.ar.overlay import OverlayLayers, OverlayScene
 from endoar.errors import DataError, EndoarError, ShapeError
+from endoar.experiments.twin_workflow import TwinCalibration
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform, transform_points
+from endoar.streams.latest import LatestValue
 from endoar.streams.synced import SyncedPose
 
 __all__ = ["EncodedFrame", "LiveSession", "LimitError", "StoreFullError", "SessionStore", "TwinCalibration",
@@ -91,6 +102,7 @@ DEPTH_LABELS = {
     "thesis": "thesis depth network (style transfer + depth)",
     "raw": "raw depth network",
     "oracle": "oracle: the twin's true depth + 0.1 mm noise (no network)",
+    "none": "no depth (no occlusion test; clicks need depth)",
 }
 
 
@@ -157,36 +169,7 @@ class SessionStore(AnnotationStore):
 
 
 # ---------------------------------------------------------------------- calibration (once per process)
-@dataclass(frozen=True, eq=False)
-class TwinCalibration:
-    """What the twin calibration workflow estimated, for the live chain.
-
-    Attributes:
-        native_camera: the calibrated CameraModel at the calibration size (`camera(size)` scales it).
-        sensor_from_camera: (4, 4) estimated hand-eye, mm.
-        world_from_tracker: (4, 4) estimated registration (world = model), mm, or None (the workflow's
-            registration failed: the chain then uses the true one and says so).
-        latency_estimate_s: estimated EM latency, s (None: not estimated; the chain then compensates the true one).
-        true_latency_s: latency of the simulated tracker, s.
-        summary: JSON-ready errors against the twin's truth (camera, hand-eye, latency, pointer, registration).
-        seconds: wall time of the workflow, s.
-    """
-
-    native_camera: CameraModel
-    sensor_from_camera: np.ndarray
-    world_from_tracker: np.ndarray | None
-    latency_estimate_s: float | None
-    true_latency_s: float
-    summary: dict
-    seconds: float
-
-    def camera(self, image_size) -> CameraModel:
-        size = tuple(int(v) for v in image_size)
-        return self.native_camera if tuple(self.native_camera.image_size) == size else self.native_camera.scaled(size)
-
-
-_SCOPE_CACHE: dict = {}
-_REGISTRATION_CACHE: dict = {}
+_CAL_CACHE: dict = {}
 _CAL_LOCK = threading.Lock()
 
 
@@ -203,75 +186,40 @@ def _f(x) -> float | None:
 
 
 def twin_calibration(scene, seed: int = 0) -> TwinCalibration:
-    """Calibrate the twin's scope (intrinsics, hand-eye, EM latency), its EM pointer and register the phantom
-    with it, as the operating room would (`endoar.experiments.twin_workflow`, steps 1-3), seeded.
+    """The twin calibration workflow (`endoar.experiments.twin_workflow.calibrate_twin`: scope intrinsics,
+    hand-eye and EM latency, the EM pointer, the phantom registration), seeded, as the operating room would.
 
-    Cached per process: the scope calibration by the scope's true lens (at the calibration size) and hand-eye,
-    the registration by the anatomy's landmarks, so sessions of other display sizes or plans reuse it.
+    A failed registration (e.g. a plan with fewer than 3 fiducials) does not stop the session: the chain then
+    uses the true one and says so. Cached per process: the scope and pointer by the scope's true lens (at the
+    calibration size) and hand-eye, the registration by the anatomy's landmarks too, so sessions of other
+    display sizes or plans reuse what they can.
 
     Args:
         scene: a TwinScene.
-        seed: seed of every simulated measurement (`run_workflow`'s convention: scope `seed`, pointer `seed + 5`,
-            registration `seed + 7`).
+        seed: seed of every simulated measurement (`calibrate_twin`'s convention).
     """
-    from endoar.experiments.twin_workflow import calibrate_pointer, calibrate_scope, register_phantom
+    from endoar.experiments.twin_workflow import calibrate_twin
 
-    t0 = time.perf_counter()
-    cal_size = (256, 256)
+    cal_size = (256, 256)  # `calibrate_scope`'s calibration size
     true_cam = scene.camera
     native_true = true_cam if tuple(true_cam.image_size) == cal_size else true_cam.scaled(cal_size)
     x_true = np.asarray(scene.endoscope.sensor_from_camera, dtype=np.float64)
     scope_key = (_fingerprint(native_true.K, native_true.dist, x_true), int(seed))
-    names, landmarks = scene.anatomy.landmark_array()
-    reg_key = (_fingerprint(landmarks), int(seed))
+    _names, landmarks = scene.anatomy.landmark_array()
+    key = (scope_key, _fingerprint(landmarks))
     with _CAL_LOCK:  # two sessions starting at once calibrate once
-        scope = _SCOPE_CACHE.get(scope_key)
-        if scope is None:
-            logger.info("calibrating the twin's scope (intrinsics, hand-eye, EM latency; seed %d) ...", seed)
-            scope = calibrate_scope(scene, seed=int(seed))
-            pointer = calibrate_pointer(seed=int(seed) + 5)
-            _SCOPE_CACHE[scope_key] = scope = (scope, pointer)
-        scope, pointer = scope
-        reg = _REGISTRATION_CACHE.get(reg_key)
-        if reg is None:
-            try:
-                reg = register_phantom(scene.anatomy, pointer.tip_in_sensor_mm, seed=int(seed) + 7)
-            except EndoarError as exc:  # e.g. a plan with fewer than 3 fiducials
-                logger.warning("phantom registration failed (%s): the chain uses the TRUE registration", exc)
-                reg = exc
-            _REGISTRATION_CACHE[reg_key] = reg
-    native = scope.calibration.camera
-    if tuple(native.image_size) != tuple(scope.calibration_size):  # pragma: no cover - defensive
-        native = native.scaled(scope.calibration_size)
-    registered = not isinstance(reg, Exception)
-    summary = {
-        "camera": {"source": "calibrated (chessboard views rendered through the true lens, corners detected)",
-                   "views_detected": int(scope.n_detected), "views": int(scope.n_views),
-                   "reprojection_rms_px": _f(scope.calibration.rms_px), "focal_error_px": _f(scope.focal_error_px),
-                   "principal_point_error_px": _f(scope.principal_point_error_px),
-                   "mapping_error_rms_px": _f(scope.mapping_error_px[0]),
-                   "calibration_size": list(scope.calibration_size)},
-        "handeye": {"source": "calibrated (AX = XB, refined)",
-                    "rotation_error_deg": _f(scope.handeye_rotation_error_deg),
-                    "translation_error_mm": _f(scope.handeye_translation_error_mm)},
-        "latency": {"source": "estimated (temporal calibration sweep)" if scope.latency_estimate_s is not None
-                    else "true (not estimated)",
-                    "estimate_ms": None if scope.latency_estimate_s is None else 1e3 * scope.latency_estimate_s,
-                    "true_ms": 1e3 * float(scope.true_latency_s),
-                    "error_ms": _f(scope.latency_error_ms) if scope.latency_estimate_s is not None else None},
-        "pointer": {"tip_error_mm": _f(pointer.tip_error_mm)},
-        "registration": ({"source": "estimated (EM pointer on the fiducials)", "n_fiducials": int(len(names)),
-                          "fre_mm": _f(reg.report.fre_mm), "tre_rms_mm": _f(reg.report.tre_rms_mm),
-                          "rotation_error_deg": _f(reg.rotation_error_deg),
-                          "translation_error_mm": _f(reg.translation_error_mm)} if registered
-                         else {"source": f"true (the workflow's registration failed: {reg})"}),
-    }
-    cal = TwinCalibration(native, np.asarray(scope.sensor_from_camera, dtype=np.float64),
-                          np.asarray(reg.world_from_tracker, dtype=np.float64) if registered else None,
-                          scope.latency_estimate_s, float(scope.true_latency_s), summary, time.perf_counter() - t0)
-    h, lat, r = summary["handeye"], summary["latency"], summary["registration"]
+        cal = _CAL_CACHE.get(key)
+        if cal is None:
+            same_lens = next((c for k, c in _CAL_CACHE.items() if k[0] == scope_key), None)
+            if same_lens is None:
+                logger.info("calibrating the twin's scope (intrinsics, hand-eye, EM latency; seed %d) ...", seed)
+            cal = calibrate_twin(scene, seed=int(seed), require_registration=False,
+                                 scope=None if same_lens is None else same_lens.scope,
+                                 pointer=None if same_lens is None else same_lens.pointer)
+            _CAL_CACHE[key] = cal
+    h, lat, r = cal.summary["handeye"], cal.summary["latency"], cal.summary["registration"]
     logger.info("twin calibration: camera f err %.3f px, hand-eye %.3f deg / %.3f mm, latency %s ms (true %.0f), "
-                "registration FRE %s mm / TRE %s mm (%.1f s)", scope.focal_error_px, h["rotation_error_deg"],
+                "registration FRE %s mm / TRE %s mm (%.1f s)", cal.scope.focal_error_px, h["rotation_error_deg"],
                 h["translation_error_mm"], None if lat["estimate_ms"] is None else round(lat["estimate_ms"], 1),
                 lat["true_ms"], r.get("fre_mm"), r.get("tre_rms_mm"), cal.seconds)
     return cal
@@ -390,29 +338,16 @@ class LiveSession:
         from endoar.pipeline.build import load_estimator
         from endoar.twin import TwinScene
 
-        if not 0.5 <= float(fps) <= 60.0:
-            raise ValueError(f"fps: expected a rate in [0.5, 60] Hz, got {fps}")
-        if image_format not in ("jpeg", "png"):
-            raise ValueError(f"image_format: expected 'jpeg' or 'png', got {image_format!r}")
         if depth not in DEPTH_SOURCES:
             raise ValueError(f"depth: expected one of {list(DEPTH_SOURCES)}, got {depth!r}")
-        for name, value, low in (("max_annotations", max_annotations, 1), ("max_total_points", max_total_points, 2),
-                                 ("max_polyline_points", max_polyline_points, 2), ("max_drag_samples", max_drag_samples, 2)):
-            if int(value) != value or value < low:
-                raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
-        self.max_annotations = int(max_annotations)
-        self.max_total_points = int(max_total_points)
-        self.max_polyline_points = int(max_polyline_points)
-        self.max_drag_samples = int(max_drag_samples)
+        self._setup(fps=fps, image_format=image_format, history=history, triplanar_period_s=triplanar_period_s,
+                    ct_spacing_mm=ct_spacing_mm, manual=manual, truth_layer=truth_layer, plan=plan,
+                    max_annotations=max_annotations, max_total_points=max_total_points,
+                    max_polyline_points=max_polyline_points, max_drag_samples=max_drag_samples)
         w, h = (int(v) for v in image_size)
-        self.fps = float(fps)
-        self.image_format = image_format
-        self.plan = plan
         self.depth = depth
         self.depth_size = None if depth_size is None else tuple(int(v) for v in depth_size)
-        self.manual = bool(manual)
         self.seed = int(seed)
-        self._lock = threading.RLock()
         # the estimator first: missing weights fail before the twin and the calibration are built
         self._estimator = None if depth == "oracle" else load_estimator(depth)
         if plan is not None:
@@ -424,25 +359,63 @@ class LiveSession:
             self.twin = TwinScene.named(scene, seed=seed, image_size=(w, h), backend=backend)
         try:
             self.anatomy = self.twin.anatomy
-            self.true_camera: CameraModel = self.twin.camera
+            self.true_camera: CameraModel | None = self.twin.camera
             self.calibration = twin_calibration(self.twin, seed=self.seed)
             #: the camera the chain believes in (calibrated): the pixels of clicks and of the overlay
-            self.camera: CameraModel = self.calibration.camera((w, h))
+            self.camera: CameraModel = self.calibration.camera_at((w, h))
             #: the simulated tracker's latency (by default the one the calibration sweep measured against)
             self.tracker_latency_s = float(self.calibration.true_latency_s if tracker_latency_s is None
                                            else tracker_latency_s)
             self.trajectory = _flythrough_loop(self.anatomy, speed_mm_s, self.fps, start_fraction, end_fraction, seed)
             self.poses = np.asarray(self.trajectory.world_from_camera)
-            self.store = SessionStore(self.max_annotations, self.max_total_points, self.max_polyline_points)
             self.overlay_scene = OverlayScene.from_anatomy(self.anatomy)
             self.monitor = GuidanceMonitor(self.anatomy)
-            self._layers = OverlayLayers()
-            self._truth_layer = bool(truth_layer)
-            self._loop_count = 0
             self.runner = self._new_runner()
         except BaseException:
             self.twin.close()
             raise
+
+    def _setup(self, *, fps: float, image_format: str, history: int, triplanar_period_s: float,
+               ct_spacing_mm: float, manual: bool, truth_layer: bool, plan, max_annotations: int,
+               max_total_points: int, max_polyline_points: int, max_drag_samples: int) -> None:
+        """What a session holds on the twin and on devices alike: bounds, store, layers, frames, loop."""
+        if not 0.5 <= float(fps) <= 60.0:
+            raise ValueError(f"fps: expected a rate in [0.5, 60] Hz, got {fps}")
+        if image_format not in ("jpeg", "png"):
+            raise ValueError(f"image_format: expected 'jpeg' or 'png', got {image_format!r}")
+        for name, value, low in (("max_annotations", max_annotations, 1), ("max_total_points", max_total_points, 2),
+                                 ("max_polyline_points", max_polyline_points, 2), ("max_drag_samples", max_drag_samples, 2)):
+            if int(value) != value or value < low:
+                raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+        self.max_annotations = int(max_annotations)
+        self.max_total_points = int(max_total_points)
+        self.max_polyline_points = int(max_polyline_points)
+        self.max_drag_samples = int(max_drag_samples)
+        self.fps = float(fps)
+        self.image_format = image_format
+        self.plan = plan
+        self.manual = bool(manual)
+        self._lock = threading.RLock()
+        self.store = SessionStore(self.max_annotations, self.max_total_points, self.max_polyline_points)
+        self._layers = OverlayLayers()
+        self._truth_layer = bool(truth_layer)
+        self._loop_count = 0
+        # the twin's (a session on devices has none of them)
+        self.twin = None
+        self.true_camera = None
+        self.calibration = None
+        self.trajectory = None
+        self.poses = None
+        self.tracker_latency_s = None
+        self.anatomy = None
+        self.overlay_scene = None
+        self.monitor = None
+        # a session on devices'
+        self._device_slot: LatestValue | None = None
+        self._device_seq = 0
+        self._device_info: dict = {}
+        self._devices_started = False
+        self._closed = False
         self.triplanar_period_s = float(triplanar_period_s)
         self._ct_spacing_mm = float(ct_spacing_mm)
         self._volume = None
@@ -461,6 +434,73 @@ class LiveSession:
         self._state_cache: tuple[tuple[int, int], dict] | None = None
         self._frame_times: list[float] = []
         self.dropped = 0
+
+    @classmethod
+    def from_devices(cls, devices: dict, *, fps: float = 8.0, image_format: str = "jpeg", plan=None, anatomy=None,
+                     calibration: dict | None = None, sources: dict | None = None, history: int = 64,
+                     triplanar_period_s: float = 1.0, manual: bool = False,
+                     max_annotations: int = MAX_ANNOTATIONS, max_total_points: int = MAX_TOTAL_POINTS,
+                     max_polyline_points: int = MAX_POLYLINE_POINTS,
+                     max_drag_samples: int = MAX_DRAG_SAMPLES) -> "LiveSession":
+        """A session on real devices: `endoar.pipeline.build.device_runner` (wall clock, threads) instead of the
+        twin (module docstring, "Devices").
+
+        Args:
+            devices: `device_runner` keyword arguments: the video and tracker Sources, camera,
+                sensor_from_camera, world_from_tracker, tool, estimator, latency_s, undistort, wait_ms,
+                delay_line, overlay_scene, pose_source, depth_source, ... (`endoar.cli.ar.Devices.runner_options`
+                gives them for the flags of `ar run`). The session adds its store, layers, guidance (with an
+                `anatomy` that has structures) and its own sink.
+            fps: the view's refresh rate, Hz (each refresh shows the newest processed frame).
+            image_format: "jpeg" or "png".
+            plan, anatomy: a plan bundle (`anatomy.plan.read_plan`) and its Anatomy (`plan_anatomy`): its
+                structures are drawn and the tri-planar views cut its volume; without a plan there are no
+                tri-planar views (DataError).
+            calibration: JSON-ready description of the calibration in use (e.g. the files given): the state's
+                ``calibration``.
+            sources: JSON-ready description of the sources as given (e.g. {"video": "scope.avi", "tracker":
+                "igtl://host:18944"}), in the pose label and the state's ``sources``.
+            history, triplanar_period_s, manual, max_*: as the twin session's.
+
+        Raises:
+            ValueError, ShapeError, FrameError, TypeError: bad options (`device_runner`).
+        """
+        from endoar.ar.guidance import GuidanceMonitor
+        from endoar.pipeline.build import device_runner
+
+        self = cls.__new__(cls)
+        self._setup(fps=fps, image_format=image_format, history=history, triplanar_period_s=triplanar_period_s,
+                    ct_spacing_mm=1.0, manual=manual, truth_layer=False, plan=plan,
+                    max_annotations=max_annotations, max_total_points=max_total_points,
+                    max_polyline_points=max_polyline_points, max_drag_samples=max_drag_samples)
+        opts = dict(devices)
+        self.anatomy = anatomy
+        if anatomy is not None:
+            if opts.get("overlay_scene") is None:
+                opts["overlay_scene"] = OverlayScene.from_anatomy(anatomy)
+            if getattr(anatomy, "structures", None):
+                self.monitor = GuidanceMonitor(anatomy)
+        self.overlay_scene = opts.get("overlay_scene")
+        slot = self._device_slot = LatestValue("browser")
+
+        def browser(frame) -> None:  # the chain's sink: the newest ARFrame, for the session's loop
+            slot.put(frame)
+
+        opts["sinks"] = [*opts.get("sinks", ()), browser]
+        opts.setdefault("log_every_s", 0.0)
+        self.runner = device_runner(annotations=self.store, layers=self._layers, guidance=self.monitor, **opts)
+        self.camera = self.runner.pipeline.camera  # the displayed image's (the pinhole one when undistorting)
+        self.depth = self.runner.describe["depth_source"]
+        self.depth_size = None
+        self.seed = None
+        self._device_info = {"calibration": dict(calibration or {"source": "given"}), "sources": dict(sources or {})}
+        logger.info("live session on devices: %s", self.runner.describe)
+        return self
+
+    @property
+    def on_devices(self) -> bool:
+        """True for a session on devices (`from_devices`): no twin, no truth."""
+        return self.twin is None
 
     # ------------------------------------------------------------------ the chain
     def _new_runner(self):
@@ -492,7 +532,9 @@ class LiveSession:
 
     # ------------------------------------------------------------------ loop
     def start(self) -> None:
-        """Start the background render loop (idempotent)."""
+        """Start the background render loop (idempotent); on devices, the device chain's threads first."""
+        if self.on_devices:
+            self._start_devices()
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop.clear()
@@ -509,8 +551,33 @@ class LiveSession:
         self._thread = None
 
     def close(self) -> None:
+        """Stop the loop; the twin closed, or the device chain stopped (its sources closed)."""
         self.stop()
-        self.twin.close()
+        self._closed = True
+        if self.twin is not None:
+            self.twin.close()
+            return
+        if self._device_slot is not None:
+            self._device_slot.close()
+        if self._devices_started:
+            self.runner.stop()
+            self._devices_started = False
+        for name in ("video", "tracker"):  # never started, or already ended: close them here (idempotent)
+            src = getattr(self.runner, name, None)
+            close = getattr(src, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception as exc:  # closing must not fail the shut-down
+                    logger.warning("closing the %s source failed: %s: %s", name, type(exc).__name__, exc)
+
+    def _start_devices(self) -> None:
+        """Start the device chain's threads (sources, chain, depth worker, sinks) once (idempotent)."""
+        with self._lock:
+            if self._devices_started or self._closed:
+                return
+            self._devices_started = True
+        self.runner.start()
 
     @property
     def running(self) -> bool:
@@ -544,9 +611,15 @@ class LiveSession:
         """Pause (the scope stops; the overlay still redraws on changes) or resume."""
         self._paused = bool(paused)
 
-    def step(self, advance: bool = True) -> EncodedFrame:
+    def step(self, advance: bool = True, timeout_s: float = 0.0) -> EncodedFrame | None:
         """The next video frame through the chain (one frame on its simulated clock), or - paused, or with
-        `advance` False - the latest one drawn again with the current annotations and layers; returns it."""
+        `advance` False - the latest one drawn again with the current annotations and layers; returns it.
+
+        On devices "the next frame" is the newest one the threaded chain has processed since the last step
+        (waiting up to `timeout_s` for one); when none came the latest is returned as it is (drawn again if the
+        annotations or layers changed since), None before the first."""
+        if self.on_devices:
+            return self._step_devices(advance, float(timeout_s))
         with self._render_lock:
             with self._lock:
                 advance = (advance and not self._paused) or self._latest is None
@@ -570,6 +643,30 @@ class LiveSession:
                 pipeline = previous.pipeline
                 ar = pipeline.redraw(previous.ar)
             return self._compose(ar, pipeline, toggles, draw_truth, version)
+
+    def _step_devices(self, advance: bool, timeout_s: float) -> EncodedFrame | None:
+        """`step` on devices (its docstring)."""
+        self._start_devices()
+        with self._render_lock:
+            with self._lock:
+                advance = (advance and not self._paused) or self._latest is None
+                previous = self._latest
+                toggles, version = self.layer_toggles(), self.store.version
+            ar = None
+            if advance:
+                got = self._device_slot.wait_newer(self._device_seq, max(0.0, timeout_s))
+                if got is not None:
+                    ar, _t, self._device_seq = got
+                    with self._lock:
+                        self._frame_times.append(time.perf_counter())
+                        self._frame_times = self._frame_times[-30:]
+            if ar is None:
+                if previous is None:
+                    return None
+                if advance and previous.store_version == version and previous.layers == toggles:
+                    return previous  # nothing new to show
+                ar = previous.pipeline.redraw(previous.ar)
+            return self._compose(ar, self.runner.pipeline, toggles, False, version)
 
     def _compose(self, ar, pipeline, toggles: dict, draw_truth: bool, version: int) -> EncodedFrame:
         """The EncodedFrame of a drawn ARFrame; `toggles`, `draw_truth`, `version`: the layers and the store version
@@ -895,13 +992,21 @@ class LiveSession:
     def _tip(self, f: EncodedFrame | None) -> np.ndarray:
         if f is not None and np.all(np.isfinite(f.world_from_camera)):
             return f.world_from_camera[:3, 3]
+        if self.poses is None:  # devices, no pose yet: the volume's centre
+            v = self._volume
+            return np.asarray(v.origin_mm) + np.asarray(v.spacing_mm) * (np.asarray(v.shape) - 1) / 2.0
         return self.poses[0][:3, 3] if f is None else self.poses[f.trajectory_index % len(self.poses)][:3, 3]
 
     def triplanar_png(self, force: bool = False) -> dict[str, bytes]:
         """Axial / coronal / sagittal PNGs through the scope tip (the chain's pose; recomputed at most every
-        period)."""
+        period).
+
+        Raises:
+            DataError: no volume to cut (a session on devices without a plan)."""
         from endoar.ar.triplanar import ct_volume_from_anatomy, ct_volume_from_volume, display_window, triplanar_views
 
+        if self.plan is None and self.anatomy is None:
+            raise DataError("tri-planar views: no volume (give a plan)")
         now = time.monotonic()
         with self._lock:
             cached = self._triplanar
@@ -974,18 +1079,19 @@ class LiveSession:
             depth_age = _f(f.ar.depth_age_ms)
         g = f.guidance if f is not None else {}
         d = self.runner.describe
+        clock = "measured" if self.on_devices else "modelled"  # the wall clock of devices, the twin's simulated one
         return {
             "frame": None if f is None else f.index,
             "trajectory_index": None if f is None else f.trajectory_index,
-            "trajectory_length": len(self.poses),
+            "trajectory_length": None if self.poses is None else len(self.poses),
             "loop": None if f is None else f.loop,
             "paused": self._paused,
             "manual": self.manual,
             "status": status,
             "pose_age_ms": age_ms,
-            "pose_age_label": "modelled",
+            "pose_age_label": clock,
             "latency_ms": None if f is None else _f(round(f.latency_ms, 2)),
-            "latency_label": "modelled" if f is None else f.ar.latency_label,
+            "latency_label": clock if f is None else f.ar.latency_label,
             "fps": None if not np.isfinite(fps) else round(fps, 2),
             "depth_source": d["depth_source"],
             "depth_label": DEPTH_LABELS.get(d["depth_source"], d["depth_source"]),
@@ -994,10 +1100,12 @@ class LiveSession:
             "pose_source": d["pose_source"],
             "pose_label": self._pose_label(d),
             "chain": {"compensation": d["compensation"], "latency_compensated_ms": d["latency_compensated_ms"],
-                      "tracker_latency_ms": d["tracker_latency_ms"], "calibration": d["calibration"],
-                      "depth_size": d["depth_size"], "display_size": d["display_size"],
-                      "depth_latency": d["depth_latency"], "video_latency": d["video_latency"]},
-            "calibration": self.calibration.summary,
+                      "tracker_latency_ms": d.get("tracker_latency_ms"), "calibration": d["calibration"],
+                      "depth_size": d.get("depth_size"), "display_size": d.get("display_size"),
+                      "depth_latency": d.get("depth_latency"), "video_latency": d.get("video_latency")},
+            "calibration": (self._device_info["calibration"] if self.on_devices else self.calibration.summary),
+            "truth_available": not self.on_devices,
+            "sources": self._sources_state(),
             "tip_world_mm": tip,
             "true_tip_world_mm": tip_true,
             "pose_error_mm": pose_err,
@@ -1010,8 +1118,29 @@ class LiveSession:
             **self._annotations_state(f),
         }
 
+    def _sources_state(self) -> dict | None:
+        """On devices, per source ("video", "tracker"): status ("waiting" for its first item, "running",
+        "ended", "error"), items delivered, the error (None: none), as given; None on the twin."""
+        if not self.on_devices:
+            return None
+        given = self._device_info.get("sources", {})
+        out = {}
+        for name, info in self.runner.source_status().items():
+            err = info.get("error")
+            status = ("error" if err else "ended" if info.get("done") else "running" if info.get("items")
+                      else "not started" if not self._devices_started else "waiting")
+            out[name] = {"status": status, "items": int(info.get("items", 0)), "error": err,
+                         "given": given.get(name)}
+        return out
+
     def _pose_label(self, d: dict) -> str:
         """What the page says of the pose: the tracker, and what of the twin's truth (if anything) the chain uses."""
+        if self.on_devices:
+            given = self._device_info.get("sources", {}).get("tracker")
+            what = {"igtl": "OpenIGTLink tracker", "ndi": "NDI tracker", "em-sim": "simulated EM tracker",
+                    "replay": "recorded tracking (replayed)"}.get(d["pose_source"], "tracker")
+            return (f"{what}{f' ({given})' if given else ''} through the hand-eye and registration given, latency "
+                    f"compensated {d['latency_compensated_ms']:.1f} ms ({d['compensation']})")
         cal = d["calibration"]
         he = "the calibrated hand-eye" if cal["handeye"] == "given" else "the twin's TRUE hand-eye"
         reg = "the estimated registration" if cal["registration"] == "given" else "the twin's TRUE registration"

@@ -4,6 +4,7 @@ or recorded tracking)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -131,6 +132,10 @@ def live(
     plan: Optional[Path] = typer.Option(None, "--plan", help=PLAN_HELP + " The twin's scope flies its planned path."),
     views: Optional[Path] = typer.Option(None, "--views", help=VIEWS_HELP),
     review: Optional[Path] = typer.Option(None, "--review", help=REVIEW_HELP),
+    calibration: str = typer.Option("true", "--calibration",
+                                    help="true (the twin's own hand-eye, registration, camera and latency; "
+                                         "labelled) or estimated (the twin calibration workflow first, as `ar "
+                                         "stability` and `serve`: ~10 s more)."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on the twin (EM tracking with 80 ms latency compensated, asynchronous depth,
@@ -141,9 +146,10 @@ def live(
     capture_to_display, capture_to_depth), slicer (port, transforms and frames sent), record (path),
     meshes (STL files written); processing_ms_p50 / processing_ms_p95 (measured CPU time of the pipeline per frame
     without the twin's rendering, depth inference included on the frames that start one), peak_rss_mb (of this
-    process); depth_size, depth_source, pose_source ("em"), compensation and calibration ("true": the twin's own
-    latency, hand-eye, registration and camera; `ar stability` and `serve` run on the calibration workflow's),
-    latency_label ("modelled": the simulated clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
+    process); depth_size, depth_source, pose_source ("em"), compensation and calibration (per quantity: "true",
+    the twin's own latency, hand-eye, registration and camera, by default; "estimated" with --calibration
+    estimated: the calibration workflow's, as `ar stability` and `serve` run on), calibration_source ("true" |
+    "estimated"), calibration_summary (the workflow's errors against the twin; null with "true"), latency_label ("modelled": the simulated clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
     views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
     --review.
     """
@@ -158,6 +164,8 @@ def live(
 
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
+    if calibration not in ("estimated", "true"):
+        raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
     w, h = parse_size(size, *SIZE_LIMITS)
     dw, dh = (w, h) if depth_size is None else parse_size(depth_size, *SIZE_LIMITS)
     if abs(dw / dh - w / h) > 0.01 * (w / h):
@@ -193,8 +201,20 @@ def live(
 
             record.parent.mkdir(parents=True, exist_ok=True)
             recorder = McapRecorder(record, image_format="jpeg", metadata={"source": "endoar ar live"})
+        cal, chain = None, {}
+        if calibration == "estimated":  # the one calibration chain (`calibrate_twin`), on this run's tracker
+            from endoar.errors import EndoarError
+            from endoar.experiments.twin_workflow import calibrate_twin
+
+            try:
+                cal = calibrate_twin(twin, seed=seed, require_registration=False)
+            except EndoarError as exc:
+                raise UserError(f"--calibration estimated: {exc}") from None
+            chain = dict(sensor_from_camera=cal.sensor_from_camera, world_from_tracker=cal.world_from_tracker,
+                         camera=cal.camera_at((w, h)), latency_estimate_s=cal.latency_estimate_s,
+                         tracker_latency_s=cal.true_latency_s)
         runner = twin_runner(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge,
-                             depth_size=(dw, dh))
+                             depth_size=(dw, dh), **chain)
         start = _time.perf_counter()
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
@@ -209,8 +229,10 @@ def live(
                 if realtime:
                     _time.sleep(max(0.0, r.t_ns / 1e9 - (_time.perf_counter() - start)))
 
-            run = follow_scripted_annotation(runner, label="target" if annotate else None, on_result=on_result)
+            run = follow_scripted_annotation(runner, label="target" if annotate else None, on_result=on_result,
+                                             true_camera=twin.camera)
         d = runner.describe
+        labels = {k: ("estimated" if v == "given" else v) for k, v in d["calibration"].items()}
         data = {
             "n_frames": len(traj), "n_not_ok": run.n_not_ok, "n_annotations": len(runner.pipeline.annotations),
             "annotation_rpe_mm": run.rpe_mm,
@@ -218,7 +240,9 @@ def live(
                         "tracker_latency_ms": d["tracker_latency_ms"]},
             "path": path.value, "image_size": [w, h], "depth_size": [dw, dh], "depth_source": d["depth_source"],
             "pose_source": d["pose_source"], "compensation": d["compensation"], "latency_label": "modelled",
-            "calibration": d["calibration"],  # "true": the twin's own hand-eye / registration / camera (labelled)
+            "calibration": labels,  # "true": the twin's own hand-eye / registration / camera (labelled)
+            "calibration_source": calibration,
+            "calibration_summary": None if cal is None else cal.summary,
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
@@ -333,6 +357,25 @@ class RunDepthOpt(str, Enum):
     none = "none"
 
 
+# ---------------------------------------------------------------------- the devices of `ar run` and `serve`
+#: Help of the device flags `ar run` and `endoar serve` share (`open_devices` parses them for both).
+VIDEO_HELP = "Video: a camera index (0), a video file (paced to its frame rate) or a stream URL (rtsp://...)."
+TRACKER_HELP = ("Tracker: igtl://HOST:PORT (PLUS Server / OpenIGTLink, TRANSFORM <tool>ToTracker) or a .mcap "
+                "recording (replayed at 1x).")
+CAMERA_HELP = "Camera calibration JSON (endoar calibrate camera)."
+HANDEYE_HELP = "sensor_from_camera 4x4 text file (endoar calibrate handeye), mm."
+REGISTRATION_HELP = "world_from_tracker 4x4 text file (patient registration, model <- tracker), mm."
+TOOL_HELP = "The scope's tool name in the tracker stream."
+LATENCY_HELP = "Tracker latency to compensate, ms (temporal calibration)."
+CAMERA_LATENCY_HELP = "Capture -> arrival latency of the video, ms (subtracted from frame arrival times; live devices)."
+UNDISTORT_HELP = "Undistort frames before depth and overlay."
+#: The device flags with a default, the same objects in both commands' signatures.
+TOOL_OPTION = typer.Option("Scope", "--tool", help=TOOL_HELP)
+LATENCY_OPTION = typer.Option(0.0, "--latency-ms", min=0.0, max=2000.0, help=LATENCY_HELP)
+CAMERA_LATENCY_OPTION = typer.Option(0.0, "--camera-latency-ms", min=0.0, max=2000.0, help=CAMERA_LATENCY_HELP)
+UNDISTORT_OPTION = typer.Option(False, "--undistort", help=UNDISTORT_HELP)
+
+
 def _transform_file(path: Path, option: str):
     """A 4x4 rigid transform from a text file, or UserError naming the option."""
     from endoar.errors import EndoarError
@@ -374,27 +417,136 @@ def _tracker_source(spec: str, tool: str):
         raise UserError(f"--tracker: {exc}") from None
 
 
+@dataclass
+class Devices:
+    """A real-device chain's inputs, parsed and opened by `open_devices` (the video is open: `close()` it).
+
+    Attributes:
+        video: the opened VideoCaptureSource. tracker: the tracker Source (IGTLTrackerSource or McapReplay).
+        camera: the CameraModel of --camera. sensor_from_camera, world_from_tracker: (4, 4) of --handeye and
+            --registration, mm.
+        tool, latency_s, undistort, depth: the flags (latency in s; depth "fused" | "thesis" | "raw" | "none").
+        estimator: the DepthEstimator (None for --depth none).
+        plan, anatomy, overlay_scene: the --plan bundle, its anatomy and overlay scene (None without).
+        specs: what was given, as given (video, tracker, camera, handeye, registration, tool).
+    """
+
+    video: object
+    tracker: object
+    camera: object
+    sensor_from_camera: object
+    world_from_tracker: object
+    tool: str
+    latency_s: float
+    undistort: bool
+    depth: str
+    estimator: object = None
+    plan: object = None
+    anatomy: object = None
+    overlay_scene: object = None
+    specs: dict = field(default_factory=dict)
+
+    @property
+    def pose_source(self) -> str:
+        """"igtl", "replay", ... (`pipeline.build.pose_source_of`)."""
+        from endoar.pipeline.build import pose_source_of
+
+        return pose_source_of(self.tracker)
+
+    def runner_options(self) -> dict:
+        """The `pipeline.build.device_runner` keyword arguments of these devices (sinks, recorder, bridge, logging
+        and the annotation store are the caller's): the delay line waits for the tracker sample bracketing a
+        frame for the compensated latency + 50 ms."""
+        return dict(video=self.video, tracker=self.tracker, camera=self.camera,
+                    sensor_from_camera=self.sensor_from_camera, world_from_tracker=self.world_from_tracker,
+                    tool=self.tool, estimator=self.estimator, overlay_scene=self.overlay_scene,
+                    latency_s=self.latency_s, undistort=self.undistort, wait_ms=1e3 * self.latency_s + 50.0,
+                    delay_line=True, depth_source=self.depth, pose_source=self.pose_source)
+
+    def close(self) -> None:
+        self.video.close()
+
+
+def open_devices(video: str, tracker: str, camera: Path, handeye: Path, registration: Path, *, tool: str = "Scope",
+                 latency_ms: float = 0.0, camera_latency_ms: float = 0.0, depth: str = "fused",
+                 undistort: bool = False, plan: Optional[Path] = None, views: Optional[Path] = None) -> Devices:
+    """Parse the device flags of `ar run` / `endoar serve --video ...`, load the calibration files and the depth
+    network, open the video (its frames must have --camera's size) and build the tracker source.
+
+    Raises:
+        UserError: a flag or a file is wrong (the message names the flag), the video does not open, the weights
+            of --depth are missing; nothing is left open.
+    """
+    from endoar.devices.video import VideoCaptureSource
+    from endoar.errors import DataError, DeviceError, EndoarError
+    from endoar.geometry.camera import CameraModel
+    from endoar.pipeline.build import load_estimator
+
+    if depth not in ("fused", "thesis", "raw", "none"):
+        raise UserError(f"--depth: expected fused, thesis, raw or none with --video, got {depth!r}")
+    try:
+        cam = CameraModel.load_json(camera)
+    except EndoarError as exc:
+        raise UserError(f"--camera: {exc}") from None
+    sensor_from_camera = _transform_file(handeye, "--handeye")
+    world_from_tracker = _transform_file(registration, "--registration")
+    the_plan = _load_plan(plan)
+    anatomy = overlay_scene = None
+    if the_plan is not None:
+        from endoar.anatomy.plan import plan_anatomy
+        from endoar.ar.overlay import OverlayScene
+
+        try:
+            anatomy = plan_anatomy(the_plan)
+        except EndoarError as exc:
+            raise UserError(f"--plan: {exc}") from None
+        overlay_scene = OverlayScene.from_anatomy(anatomy)
+    elif views is not None:
+        raise UserError("--views: needs --plan (the volume the slices are cut from)")
+    try:
+        source = VideoCaptureSource(video, realtime=True, camera_latency_s=camera_latency_ms / 1e3)
+    except DeviceError as exc:
+        raise UserError(f"--video: {exc}") from None
+    tracker_source = _tracker_source(tracker, tool)
+    try:
+        source.open()
+    except DeviceError as exc:
+        raise UserError(f"--video: {exc}") from None
+    try:
+        if source.frame_size is not None and tuple(source.frame_size) != tuple(cam.image_size):
+            raise UserError(f"--video: frames are {source.frame_size[0]}x{source.frame_size[1]} px but --camera is "
+                            f"calibrated for {cam.width}x{cam.height} px")
+        estimator = None
+        if depth != "none":
+            try:
+                estimator = load_estimator(depth)
+            except ImportError as exc:
+                raise UserError(f"--depth {depth}: needs torch ({exc}); install endoar[depth] or use "
+                                "--depth none") from None
+            except DataError as exc:
+                raise UserError(f"--depth {depth}: {exc}") from None
+    except BaseException:
+        source.close()
+        raise
+    specs = {"video": str(video), "tracker": str(tracker), "camera": str(camera), "handeye": str(handeye),
+             "registration": str(registration), "tool": str(tool)}
+    return Devices(source, tracker_source, cam, sensor_from_camera, world_from_tracker, str(tool),
+                   float(latency_ms) / 1e3, bool(undistort), depth, estimator, the_plan, anatomy, overlay_scene, specs)
+
+
 @app.command("run")
 def run(
-    video: str = typer.Option(..., "--video", help="Video: a camera index (0), a video file (paced to its frame "
-                                                  "rate) or a stream URL (rtsp://...)."),
-    tracker: str = typer.Option(..., "--tracker", help="Tracker: igtl://HOST:PORT (PLUS Server / OpenIGTLink, "
-                                                      "TRANSFORM <tool>ToTracker) or a .mcap recording "
-                                                      "(replayed at 1x)."),
-    camera: Path = typer.Option(..., "--camera", help="Camera calibration JSON (endoar calibrate camera)."),
-    handeye: Path = typer.Option(..., "--handeye",
-                                 help="sensor_from_camera 4x4 text file (endoar calibrate handeye), mm."),
-    registration: Path = typer.Option(..., "--registration", help="world_from_tracker 4x4 text file (patient "
-                                                                   "registration, model <- tracker), mm."),
-    tool: str = typer.Option("Scope", "--tool", help="The scope's tool name in the tracker stream."),
-    latency_ms: float = typer.Option(0.0, "--latency-ms", min=0.0, max=2000.0, help="Tracker latency to compensate, ms (temporal "
-                                                               "calibration)."),
-    camera_latency_ms: float = typer.Option(0.0, "--camera-latency-ms", min=0.0, max=2000.0,
-                                            help="Capture -> arrival latency of the video, ms (subtracted from "
-                                                 "frame arrival times; live devices)."),
+    video: str = typer.Option(..., "--video", help=VIDEO_HELP),
+    tracker: str = typer.Option(..., "--tracker", help=TRACKER_HELP),
+    camera: Path = typer.Option(..., "--camera", help=CAMERA_HELP),
+    handeye: Path = typer.Option(..., "--handeye", help=HANDEYE_HELP),
+    registration: Path = typer.Option(..., "--registration", help=REGISTRATION_HELP),
+    tool: str = TOOL_OPTION,
+    latency_ms: float = LATENCY_OPTION,
+    camera_latency_ms: float = CAMERA_LATENCY_OPTION,
     depth: RunDepthOpt = typer.Option(RunDepthOpt.fused, "--depth",
                                       help="Depth network (committed weights; asynchronous) or none."),
-    undistort: bool = typer.Option(False, "--undistort", help="Undistort frames before depth and overlay."),
+    undistort: bool = UNDISTORT_OPTION,
     slicer_port: Optional[int] = typer.Option(None, "--slicer-port", min=0, max=65535,
                                               help="Serve OpenIGTLink on this port for 3D Slicer (0: any free port)."),
     record: Optional[Path] = typer.Option(None, "--record", help="Record tracking, raw video, overlay, depth and "
@@ -418,56 +570,19 @@ def run(
     """
     import time as _time
 
-    from endoar.devices.video import VideoCaptureSource
-    from endoar.errors import DataError, DeviceError, EndoarError
-    from endoar.geometry.camera import CameraModel
-    from endoar.pipeline.build import device_runner, load_estimator
+    from endoar.errors import DeviceError
+    from endoar.pipeline.build import device_runner
 
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
-    try:
-        cam = CameraModel.load_json(camera)
-    except EndoarError as exc:
-        raise UserError(f"--camera: {exc}") from None
-    sensor_from_camera = _transform_file(handeye, "--handeye")
-    world_from_tracker = _transform_file(registration, "--registration")
-    the_plan = _load_plan(plan)
-    anatomy = overlay_scene = None
-    if the_plan is not None:
-        from endoar.anatomy.plan import plan_anatomy
-        from endoar.ar.overlay import OverlayScene
-
-        try:
-            anatomy = plan_anatomy(the_plan)
-        except EndoarError as exc:
-            raise UserError(f"--plan: {exc}") from None
-        overlay_scene = OverlayScene.from_anatomy(anatomy)
-    elif views is not None:
-        raise UserError("--views: needs --plan (the volume the slices are cut from)")
-    plan_views, tip_path = _plan_outputs(anatomy, the_plan, views, review)
-    try:
-        source = VideoCaptureSource(video, realtime=True, camera_latency_s=camera_latency_ms / 1e3)
-    except DeviceError as exc:
-        raise UserError(f"--video: {exc}") from None
-    tracker_source = _tracker_source(tracker, tool)
-    try:
-        source.open()
-    except DeviceError as exc:
-        raise UserError(f"--video: {exc}") from None
+    dev = open_devices(video, tracker, camera, handeye, registration, tool=tool, latency_ms=latency_ms,
+                       camera_latency_ms=camera_latency_ms, depth=depth.value, undistort=undistort, plan=plan,
+                       views=views)
+    source, tracker_source = dev.video, dev.tracker
+    the_plan, anatomy, world_from_tracker = dev.plan, dev.anatomy, dev.world_from_tracker
     bridge = recorder = None
     try:
-        if source.frame_size is not None and tuple(source.frame_size) != tuple(cam.image_size):
-            raise UserError(f"--video: frames are {source.frame_size[0]}x{source.frame_size[1]} px but --camera is "
-                            f"calibrated for {cam.width}x{cam.height} px")
-        estimator = None
-        if depth is not RunDepthOpt.none:
-            try:
-                estimator = load_estimator(depth.value)
-            except ImportError as exc:
-                raise UserError(f"--depth {depth.value}: needs torch ({exc}); install endoar[depth] or use "
-                                "--depth none") from None
-            except DataError as exc:
-                raise UserError(f"--depth {depth.value}: {exc}") from None
+        plan_views, tip_path = _plan_outputs(anatomy, the_plan, views, review)
         if slicer_port is not None:
             from endoar.pipeline.sinks import SlicerBridge
 
@@ -488,11 +603,8 @@ def run(
         sinks = [plan_views] if plan_views is not None else []
         if tip_path is not None and plan_views is None:
             sinks.append(TipPathSink(tip_path))
-        runner = device_runner(source, tracker_source, camera=cam, sensor_from_camera=sensor_from_camera,
-                               world_from_tracker=world_from_tracker, tool=tool, estimator=estimator,
-                               overlay_scene=overlay_scene, sinks=sinks,
-                               latency_s=latency_ms / 1e3, undistort=undistort, recorder=recorder, bridge=bridge,
-                               wait_ms=latency_ms + 50.0, delay_line=True, log_every_s=0.0 if as_json else 10.0)
+        runner = device_runner(**dev.runner_options(), sinks=sinks, recorder=recorder, bridge=bridge,
+                               log_every_s=0.0 if as_json else 10.0)
         start = _time.monotonic()
         deadline = None if duration_s is None else start + duration_s
         runner.start()

@@ -1,8 +1,8 @@
 """AR stability evaluation on the twin: thesis section 4.3.2 / 4.4.2, run on endoar's own estimates.
 
-Calibration (once per evaluation, `calibrate`): the scope's intrinsics, hand-eye and EM latency from the
-calibration workflow (`twin_workflow.calibrate_scope`), the pointer's tip (`calibrate_pointer`) and the
-phantom's registration with it (`register_phantom`). The live chain (`pipeline.build.twin_runner`) runs on
+Calibration (once per evaluation, `calibrate`): the scope's intrinsics, hand-eye and EM latency, the pointer's
+tip and the phantom's registration with it, from the calibration workflow (`twin_workflow.calibrate_twin`, the
+chain `endoar serve` and `run_workflow` use too). The live chain (`pipeline.build.twin_runner`) runs on
 those estimates: the calibrated camera, the estimated `sensor_from_camera`, `world_from_tracker =
 inv(tracker_from_model)` and the latency temporal calibration estimated (`"calibration": "estimated"`,
 `"latency_compensation": "estimated"`). `calibration="true"` runs on the twin's truth instead (labelled).
@@ -181,6 +181,18 @@ class StabilityCalibration:
                    np.asarray(registration.world_from_tracker, dtype=np.float64), float(scope.latency_estimate_s),
                    scores, float(seconds))
 
+    @classmethod
+    def from_twin(cls, calibration) -> "StabilityCalibration":
+        """From a `twin_workflow.TwinCalibration` (`calibrate_twin`).
+
+        Raises:
+            EndoarError: no latency estimate, or no registration.
+        """
+        if calibration.registration is None:
+            raise EndoarError(f"calibration: the phantom registration failed ({calibration.registration_error})")
+        return cls.from_workflow(calibration.scope, calibration.registration, calibration.pointer,
+                                 calibration.seconds)
+
     def to_dict(self) -> dict:
         return {"source": self.source, "latency_estimate_ms": None if self.latency_estimate_s is None
                 else 1e3 * self.latency_estimate_s, "scores": dict(self.scores), "seconds": float(self.seconds)}
@@ -188,14 +200,12 @@ class StabilityCalibration:
 
 def calibrate(scene, *, seed: int = 0, tracker_latency_s: float = TRACKER_LATENCY_S,
               tracker_jitter_s: float = TRACKER_JITTER_S) -> StabilityCalibration:
-    """Calibrate the scope, the pointer and register the phantom on the twin (module docstring)."""
-    from endoar.experiments.twin_workflow import calibrate_pointer, calibrate_scope, register_phantom
+    """Calibrate the scope, the pointer and register the phantom on the twin (module docstring):
+    `twin_workflow.calibrate_twin` on the stability run's tracker."""
+    from endoar.experiments.twin_workflow import calibrate_twin
 
-    t0 = time.perf_counter()
-    scope = calibrate_scope(scene, seed=seed, tracker_latency_s=tracker_latency_s, tracker_jitter_s=tracker_jitter_s)
-    pointer = calibrate_pointer(seed=seed + 5)
-    reg = register_phantom(scene.anatomy, pointer.tip_in_sensor_mm, seed=seed + 7)
-    return StabilityCalibration.from_workflow(scope, reg, pointer, time.perf_counter() - t0)
+    cal = calibrate_twin(scene, seed=seed, tracker_latency_s=tracker_latency_s, tracker_jitter_s=tracker_jitter_s)
+    return StabilityCalibration.from_twin(cal)
 
 
 def true_calibration() -> StabilityCalibration:

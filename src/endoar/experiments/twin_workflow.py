@@ -37,7 +37,9 @@ estimate against the twin's ground truth. Later steps use the earlier steps' est
    `ar.guidance.GuidanceMonitor` gives the scope tip's distance to every critical structure with the
    estimated pose, beside the true distance.
 
-`run_workflow` chains the four. The stability protocol of thesis 4.3.2 is `ar.stability.evaluate_stability`.
+`calibrate_twin` runs steps 1-3 (the one calibration chain: `endoar serve`, `ar stability`, `ar live
+--calibration estimated` and `run_workflow` all call it) and returns a `TwinCalibration`; `run_workflow` chains
+it with the fly-through. The stability protocol of thesis 4.3.2 is `ar.stability.evaluate_stability`.
 
 Annotation truth: an annotation point is drawn, in the frame it was made on, at the pixel its estimated
 3-D point projects to with that frame's estimated pose and camera (for a click: the clicked pixel). Its
@@ -67,7 +69,7 @@ from endoar.calibration.pivot import PivotCalibration, calibrate_pivot
 from endoar.calibration.temporal import TimeOffset, estimate_time_offset
 from endoar.devices.em import AURORA_LIKE_LATENCY_S, DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SimulatedEMTracker
 from endoar.devices.em import SensorCoils
-from endoar.errors import CalibrationError, DataError, FrameError, RegistrationError
+from endoar.errors import CalibrationError, DataError, EndoarError, FrameError, RegistrationError
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import (
     average_transforms,
@@ -96,6 +98,7 @@ __all__ = [
     "PointerCalibrationResult",
     "PhantomRegistrationResult",
     "RepeatedRegistrationResult",
+    "TwinCalibration",
     "FlythroughResult",
     "TwinWorkflowResult",
     "board_views",
@@ -103,6 +106,7 @@ __all__ = [
     "calibrate_scope",
     "calibrate_pointer",
     "register_phantom",
+    "calibrate_twin",
     "repeat_registration",
     "fly_through",
     "true_points",
@@ -756,6 +760,153 @@ def register_phantom(anatomy, tip_in_sensor_mm, *, true_tip_in_sensor_mm=STYLUS_
     return res
 
 
+def _fn(x) -> float | None:
+    """A finite float or None (None and NaN alike)."""
+    return None if x is None else _f(x)
+
+
+# ---------------------------------------------------------------------- 1-3 together: the calibration chain
+@dataclass(frozen=True, eq=False)
+class TwinCalibration:
+    """Steps 1-3 of the workflow on the twin: scope (camera, hand-eye, EM latency), pointer, registration.
+
+    Attributes:
+        scope: the ScopeCalibrationResult (step 1).
+        pointer: the PointerCalibrationResult (step 2).
+        registration: the PhantomRegistrationResult (step 3), or None when it failed and `calibrate_twin` was
+            told to go on (`registration_error` says why; the chain then uses the true registration, labelled).
+        registration_error: why the registration failed (None: it did not).
+        step_seconds: wall time of each step, s ("scope", "pointer", "registration").
+    """
+
+    scope: ScopeCalibrationResult
+    pointer: PointerCalibrationResult
+    registration: PhantomRegistrationResult | None
+    registration_error: str | None = None
+    step_seconds: dict = field(default_factory=dict)
+
+    @property
+    def seconds(self) -> float:
+        """Wall time of the three steps together, s."""
+        return float(sum(self.step_seconds.values()))
+
+    @property
+    def native_camera(self) -> CameraModel:
+        """The calibrated camera at the calibration size (`scope.calibration_size`)."""
+        native = self.scope.calibration.camera
+        size = tuple(self.scope.calibration_size)
+        return native if not size or tuple(native.image_size) == size else native.scaled(size)
+
+    def camera_at(self, image_size) -> CameraModel:
+        """The calibrated camera scaled to `image_size` (w, h), px."""
+        size = tuple(int(v) for v in image_size)
+        native = self.native_camera
+        return native if tuple(native.image_size) == size else native.scaled(size)
+
+    @property
+    def sensor_from_camera(self) -> np.ndarray:
+        """(4, 4) estimated hand-eye, mm."""
+        return np.asarray(self.scope.sensor_from_camera, dtype=np.float64)
+
+    @property
+    def world_from_tracker(self) -> np.ndarray | None:
+        """(4, 4) estimated registration (world = model), mm; None when it failed."""
+        return None if self.registration is None else np.asarray(self.registration.world_from_tracker,
+                                                                  dtype=np.float64)
+
+    @property
+    def latency_estimate_s(self) -> float | None:
+        """The EM latency the temporal calibration estimated, s (None: not run)."""
+        return self.scope.latency_estimate_s
+
+    @property
+    def true_latency_s(self) -> float:
+        """The simulated tracker's latency the sweep ran against, s."""
+        return float(self.scope.true_latency_s)
+
+    @property
+    def summary(self) -> dict:
+        """JSON-ready errors against the twin's truth, by step (`endoar serve`'s ``calibration`` state)."""
+        scope, pointer, reg = self.scope, self.pointer, self.registration
+        est = scope.latency_estimate_s
+        return {
+            "camera": {"source": "calibrated (chessboard views rendered through the true lens, corners detected)",
+                       "views_detected": int(scope.n_detected), "views": int(scope.n_views),
+                       "reprojection_rms_px": _fn(scope.calibration.rms_px), "focal_error_px": _fn(scope.focal_error_px),
+                       "principal_point_error_px": _fn(scope.principal_point_error_px),
+                       "mapping_error_rms_px": _fn(scope.mapping_error_px[0]),
+                       "calibration_size": list(scope.calibration_size)},
+            "handeye": {"source": "calibrated (AX = XB, refined)",
+                        "rotation_error_deg": _fn(scope.handeye_rotation_error_deg),
+                        "translation_error_mm": _fn(scope.handeye_translation_error_mm)},
+            "latency": {"source": "estimated (temporal calibration sweep)" if est is not None
+                        else "true (not estimated)",
+                        "estimate_ms": None if est is None else 1e3 * est,
+                        "true_ms": 1e3 * float(scope.true_latency_s),
+                        "error_ms": _fn(scope.latency_error_ms) if est is not None else None},
+            "pointer": {"tip_error_mm": _fn(pointer.tip_error_mm)},
+            "registration": ({"source": "estimated (EM pointer on the fiducials)",
+                              "n_fiducials": int(len(reg.landmark_names)),
+                              "fre_mm": _fn(reg.report.fre_mm), "tre_rms_mm": _fn(reg.report.tre_rms_mm),
+                              "rotation_error_deg": _fn(reg.rotation_error_deg),
+                              "translation_error_mm": _fn(reg.translation_error_mm)} if reg is not None
+                             else {"source": f"true (the workflow's registration failed: {self.registration_error})"}),
+        }
+
+    def to_dict(self) -> dict:
+        return {"scope": self.scope.to_dict(), "pointer": self.pointer.to_dict(),
+                "registration": None if self.registration is None else self.registration.to_dict(),
+                "registration_error": self.registration_error,
+                "seconds": {k: float(v) for k, v in self.step_seconds.items()}}
+
+
+def calibrate_twin(scene, *, seed: int = 0, tracker_latency_s: float = AURORA_LIKE_LATENCY_S,
+                   tracker_jitter_s: float = 0.0, scope_options: dict | None = None,
+                   scope: ScopeCalibrationResult | None = None, pointer: PointerCalibrationResult | None = None,
+                   require_registration: bool = True) -> TwinCalibration:
+    """Calibrate the twin's scope and EM pointer and register the phantom with the pointer (steps 1-3).
+
+    The seeds follow one convention: the scope `seed`, the pointer `seed + 5`, the registration `seed + 7`.
+
+    Args:
+        scene: a TwinScene (its lens, hand-eye and anatomy are the truth the steps are scored against).
+        seed: seed of every simulated measurement.
+        tracker_latency_s, tracker_jitter_s: the simulated EM tracker's latency and jitter, s (what the temporal
+            sweep estimates; use the live run's).
+        scope_options: further `calibrate_scope` keyword arguments (they win over the two above).
+        scope, pointer: results of steps 1 / 2 already computed (e.g. cached for the same lens): reused, not
+            run again.
+        require_registration: raise when the registration fails (else the result has `registration` None and
+            `registration_error`: a plan with fewer than 3 fiducials, ...).
+
+    Raises:
+        CalibrationError: the scope calibration failed. RegistrationError: the registration failed and
+        `require_registration`.
+    """
+    secs: dict = {}
+    t = time.perf_counter()
+    if scope is None:
+        opts = {"tracker_latency_s": float(tracker_latency_s), "tracker_jitter_s": float(tracker_jitter_s),
+                **(scope_options or {})}
+        scope = calibrate_scope(scene, seed=int(seed), **opts)
+    secs["scope"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if pointer is None:
+        pointer = calibrate_pointer(seed=int(seed) + 5)
+    secs["pointer"] = time.perf_counter() - t
+    t = time.perf_counter()
+    reg, why = None, None
+    try:
+        reg = register_phantom(scene.anatomy, pointer.tip_in_sensor_mm, seed=int(seed) + 7)
+    except EndoarError as exc:  # RegistrationError, a plan's odd landmarks, ...
+        if require_registration:
+            raise
+        why = str(exc)
+        logger.warning("phantom registration failed (%s): the chain uses the TRUE registration", exc)
+    secs["registration"] = time.perf_counter() - t
+    return TwinCalibration(scope, pointer, reg, why, secs)
+
+
 @dataclass(frozen=True, eq=False)
 class RepeatedRegistrationResult:
     """K repeated fiducial acquisitions and registrations of the phantom: measured vs predicted RMS TRE.
@@ -1229,16 +1380,9 @@ def run_workflow(scene, *, seed: int = 0, depth_path: str = "fused", estimator=N
         flythrough_options: extra `fly_through` keyword arguments.
         on_frame: per-frame callback of the fly-through.
     """
-    secs = {}
-    t = time.perf_counter()
-    scope = calibrate_scope(scene, seed=seed, **(calibration_options or {}))
-    secs["scope"] = time.perf_counter() - t
-    t = time.perf_counter()
-    pointer = calibrate_pointer(seed=seed + 5)
-    secs["pointer"] = time.perf_counter() - t
-    t = time.perf_counter()
-    reg = register_phantom(scene.anatomy, pointer.tip_in_sensor_mm, seed=seed + 7)
-    secs["registration"] = time.perf_counter() - t
+    cal = calibrate_twin(scene, seed=seed, scope_options=calibration_options)
+    scope, pointer, reg = cal.scope, cal.pointer, cal.registration
+    secs = dict(cal.step_seconds)
     t = time.perf_counter()
     fly = fly_through(scene, scope.sensor_from_camera, reg.world_from_tracker,
                       camera=scope.camera if use_calibrated_camera else None,

@@ -37,8 +37,8 @@ from endoar.pipeline.runner import Runner
 from endoar.pipeline.stages import DepthStage
 from endoar.streams.records import TrackingSample
 
-__all__ = ["DEPTH_PATHS", "COMPENSATIONS", "twin_runner", "device_runner", "load_estimator", "network_predictor",
-           "oracle_predictor", "inference_latency"]
+__all__ = ["DEPTH_PATHS", "COMPENSATIONS", "POSE_SOURCES", "twin_runner", "device_runner", "pose_source_of",
+           "load_estimator", "network_predictor", "oracle_predictor", "inference_latency"]
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +49,21 @@ DEPTH_PATHS = ("fused", "thesis", "raw", "oracle")
 COMPENSATIONS = ("estimated", "true", "none", "naive")
 
 _ESTIMATORS: dict = {}
+
+#: tracker Source class -> the `pose_source` a device chain reports (`pose_source_of`).
+POSE_SOURCES = {"NDITrackerSource": "ndi", "IGTLTrackerSource": "igtl", "SimulatedEMTracker": "em-sim",
+                "McapReplay": "replay"}
+
+
+def pose_source_of(tracker) -> str:
+    """What a tracker Source is, in one word: "ndi", "igtl", "em-sim" (simulated EM), "replay" (a recording),
+    "none" (no tracker), else "tracker" (`POSE_SOURCES`, by class, subclasses included)."""
+    if tracker is None:
+        return "none"
+    for cls in type(tracker).__mro__:
+        if cls.__name__ in POSE_SOURCES:
+            return POSE_SOURCES[cls.__name__]
+    return "tracker"
 
 
 def load_estimator(path: str):
@@ -268,7 +283,8 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
                   wait_ms: float = 0.0, delay_line: bool = False, layers: OverlayLayers | None = None, recorder=None,
                   bridge=None,
                   clock: Callable[[], int] = WALL_CLOCK, log_every_s: float = 10.0, guidance=None,
-                  stop_on_source_end: bool = True) -> Runner:
+                  stop_on_source_end: bool = True, pose_source: str | None = None,
+                  depth_source: str | None = None) -> Runner:
     """The AR chain on real devices (video + tracker Sources), on the wall clock (threads).
 
     Args:
@@ -283,6 +299,8 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         undistort: undistort frames first (the chain then uses the camera's K without distortion).
         wait_ms, delay_line: wait for the tracker sample bracketing a frame (in the delay line with
             `delay_line`, so the chain keeps the video's throughput with a slow tracker).
+        pose_source, depth_source: what `describe` says the pose and the depth come from (default: the
+            tracker's kind, `pose_source_of`; the estimator's `path`, "network", or "none").
         others: as `ARPipeline` / `Runner`.
 
     Raises:
@@ -319,7 +337,12 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
 
     runner = Runner(pipeline, video, tracker, sinks=_with_bridge(sinks, bridge, pipeline), clock=clock, recorder=recorder, log_every_s=log_every_s,
                     stop_on_source_end=stop_on_source_end, frame_ready=pose_arrived if delay_line else None)
-    runner.describe = {"depth_source": "none" if estimator is None else getattr(estimator, "path", "network"),
-                       "pose_source": "tracker", "compensation": "given", "latency_compensated_ms": 1e3 * lat,
-                       "calibration": {"handeye": "given", "registration": "given", "camera": "given"}}
+    runner.describe = {  # what the chain runs on: the devices and the calibration given (no truth)
+        "depth_source": depth_source or ("none" if estimator is None else getattr(estimator, "path", "network")),
+        "pose_source": pose_source or pose_source_of(tracker), "compensation": "given",
+        "latency_compensated_ms": 1e3 * lat, "tracker_latency_ms": None, "tracker_jitter_ms": None,
+        "calibration": {"handeye": "given", "registration": "given", "camera": "given"},
+        "depth_size": None if depth is None else list(size),
+        "display_size": list(camera.image_size), "depth_latency": None, "video_latency": None,
+    }
     return runner

@@ -64,6 +64,9 @@
 
   function calibrationText(c) {
     if (!c) return "-";
+    if (!c.handeye || typeof c.handeye === "string") {  // devices: the calibration given (files), no truth to score
+      return Object.entries(c).map(([k, v]) => `${k}: ${v}`).join("; ");
+    }
     const he = c.handeye || {}, lat = c.latency || {}, reg = c.registration || {};
     const parts = [`hand-eye err ${fmt(he.rotation_error_deg, "deg", 2)} / ${fmt(he.translation_error_mm, "mm", 2)}`];
     if (lat.estimate_ms !== null && lat.estimate_ms !== undefined) parts.push(`latency est ${fmt(lat.estimate_ms, "ms", 1)} (true ${fmt(lat.true_ms, "ms")})`);
@@ -95,6 +98,10 @@
     $("m-pose-error").textContent = s.pose_error_mm === null || s.pose_error_mm === undefined ? "-"
       : `${fmt(s.pose_error_mm, "mm", 2)} (scope tip, registration error included)`;
     $("m-calibration").textContent = calibrationText(s.calibration);
+    const truthBox = document.querySelector("input[data-layer='truth']");
+    if (truthBox) truthBox.parentElement.hidden = s.truth_available === false;  // devices: no truth to draw
+    $("m-sources").textContent = !s.sources ? "twin (simulated)" : Object.entries(s.sources).map(([k, v]) =>
+      `${k} ${v.status}${v.error ? ": " + v.error : ""}`).join("; ");
     const w = s.warnings || {};
     $("m-warning").textContent = w.message || "-";
     $("warning").textContent = `${w.level}${w.nearest ? " " + w.nearest + " " + fmt(w.nearest_mm, "mm", 1) : ""}`;
