@@ -6,8 +6,9 @@ of `DepthEstimator` -- thesis (CycleGAN -> depth net), fused, raw -- and shows: 
 per frame, the metric table next to Table 4.1 (SSIM 0.8310 +- 0.0655, NRMSE 0.3224 +- 0.0773;
 Mahmood et al. 0.77 / 0.23), the latency of each path with torch and ONNX Runtime next to the
 thesis's GPU figures (40 ms style + 60 ms depth), and the depth at fixed wall points along a short
-forward-backward path with and without the temporal filter. Everything is measured at run time
-(< ~60 s on 2 cores).
+forward-backward path with and without the temporal filter; then out of distribution: the iLADDER CT
+airway (unseen anatomy, modelled) and the 35 real sinus frames against their sparse SfM depth (measured,
+median-scaled, beside the brightness heuristic). Everything is measured at run time (< ~90 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ logger = logging.getLogger(__name__)
 
 N_FRAMES = 24
 N_SHOWN = 4
+N_ILADDER = 12
 SIZE = (128, 128)
 PATH_LABELS = {"thesis": "thesis (CycleGAN -> depth net)", "fused": "fused (one net, endoscopic input)",
                "raw": "raw (depth net on endoscopic frames)"}
@@ -117,6 +119,77 @@ def _predict_one(est, rgb, info):
 
     depth, raw = predict_frames(est, [rgb], run_size=info["train_size"])
     return depth[0], raw[0]
+
+
+def _generalisation(sec, out_dir, estimators: dict) -> dict:
+    """Out of distribution, beside the twin's held-out phantom: the CT airway (unseen anatomy, modelled) and the
+    real sinus frames against their sparse SfM depth (measured), each path and the brightness heuristic scored."""
+    from endoar.depth.data import default_real_dir
+    from endoar.depth.evaluate import EvalFrames, evaluate
+    from endoar.depth.sfm_depth import write_sfm_eval_set
+    from endoar.twin.dataset import write_dataset
+
+    summary: dict = {}
+    il_dir = Path(out_dir) / "depth_iladder"
+    try:
+        write_dataset("iladder", N_ILADDER, il_dir, seed=0, size=SIZE, progress=False)
+    except Exception as exc:  # noqa: BLE001 - the CT airway's data may be absent: say so, go on
+        sec.text(f"Unseen anatomy (iLADDER CT airway) not scored: {type(exc).__name__}: {exc}")
+        il_dir = None
+    if il_dir is not None:
+        frames = EvalFrames(il_dir)
+        shown = [int(k) for k in np.linspace(0, len(frames) - 1, N_SHOWN).round().astype(int)]
+        rgbs, gts, masks = zip(*(frames[k] for k in range(len(frames))))
+        preds, rows, styled = {}, [], None
+        for path, (est, info) in estimators.items():
+            r = evaluate(il_dir, estimator=est, run_size=info["train_size"])
+            depth, raw = _predict(est, rgbs, info)
+            preds[path] = depth
+            if path == "thesis":
+                styled = [x.styled_rgb for x in raw]
+            m, fov = r.metrics, r.metrics.get("fov", {})
+            rows.append([PATH_LABELS[path], _fmt_pm(m["ssim"], m["ssim_std"]), _fmt_pm(m["nrmse"], m["nrmse_std"]),
+                         _fmt_pm(fov.get("ssim"), fov.get("ssim_std")), _fmt_pm(fov.get("nrmse"), fov.get("nrmse_std")),
+                         r.median["abs_rel"], r.median["scale_mean"]])
+            summary.update({f"depth_iladder_{path}_ssim": m["ssim"], f"depth_iladder_{path}_nrmse": m["nrmse"],
+                            f"depth_iladder_{path}_fov_ssim": fov.get("ssim"),
+                            f"depth_iladder_{path}_abs_rel_median": r.median["abs_rel"]})
+        sec.figure(_depth_figure(list(rgbs), styled, list(gts), preds, list(masks), shown), "depth_iladder.png",
+                   caption="Unseen anatomy (modelled): the iLADDER CT airway, never trained on, rendered by the twin "
+                           f"({N_ILADDER} views along its centreline). Rows as above.")
+        rows.append(["thesis, Table 4.1 (real phantom video)", "0.8310", "0.3224", "-", "-", "-", "-"])
+        sec.grid(["path", "SSIM (pixels with ground truth)", "NRMSE", "SSIM (whole field of view)", "NRMSE (whole field of view)",
+                  "abs-rel (median-scaled)", "median scale"], rows)
+        sec.text("Out of distribution (unseen anatomy). SSIM / NRMSE on the metric prediction: on pixels with ground truth "
+                 "within 25 mm, and over the whole field stop (no ground truth = far, both clamped to 0.01-25 mm). A median "
+                 "scale far from 1 means the metric scale did not carry over; the EM-motion scale estimate is the remedy live.")
+    real_root = default_real_dir()
+    segment = None if real_root is None else real_root / "bag_1" / "_start_004259_end_004629_stride_25_segment_13"
+    if segment is None or not segment.is_dir():
+        sec.text("Real sinus frames with SfM depth not found under ../shared/data: real-frame scores skipped.")
+        return summary
+    sfm_dir = Path(out_dir) / "depth_real_sinus"
+    write_sfm_eval_set(segment, sfm_dir, (256, 256))
+    rows = []
+    for path, (est, info) in [("brightness", (None, {})), *estimators.items()]:
+        r = evaluate(sfm_dir, path="brightness", alignment="median") if est is None else \
+            evaluate(sfm_dir, estimator=est, alignment="median", run_size=info["train_size"])
+        rows.append([PATH_LABELS.get(path, "brightness heuristic (5 mm / sqrt(grey), 3x3 blur)"), r.median["abs_rel"],
+                     r.median["delta1"], r.median["rmse_mm"]])
+        summary[f"depth_real_{path}_abs_rel"] = r.median["abs_rel"]
+        summary[f"depth_real_{path}_delta1"] = r.median["delta1"]
+    sec.grid(["path", "abs-rel (median-scaled)", "delta1", "RMSE (SfM units)"], rows)
+    sec.text("Measured, out of distribution: the 35 real sinus frames (JHU, Liu et al. 2020) against the sparse depth of "
+             "their SfM reconstruction (570 points seen from every view, `endoar depth sfm-set`), per-image median scaling "
+             "(SfM has no scale). The bar of issue 12: every path below the brightness heuristic's abs-rel.")
+    return summary
+
+
+def _predict(est, rgbs, info):
+    """Each frame's depth (mm) and raw prediction through `est` at its training size."""
+    from endoar.depth.evaluate import predict_frames
+
+    return predict_frames(est, list(rgbs), run_size=info["train_size"])
 
 
 def build_depth(report: Report, out_dir, seed: int = 0) -> dict:
@@ -212,6 +285,8 @@ def build_depth(report: Report, out_dir, seed: int = 0) -> dict:
                            "so not a test set) through each path. No ground truth: this shows only whether the paths read the "
                            "shading the same way (dark cleft = far, bright mucosa = near) and whether texture and specular "
                            "highlights leak into the depth.")
+
+    summary.update(_generalisation(sec, out_dir, estimators))
 
     # latency
     t_b = time.perf_counter()
