@@ -125,3 +125,27 @@ def test_cardinality_ssim_map_shapes():
     s, w = L.ssim_map(x, y, torch.ones(3, 1, 17, 13))
     assert s.shape == w.shape == x.shape
     assert set(np.unique(w.numpy())) <= {0.0, 1.0}
+
+
+def test_feature_scale_invariant_log_is_blind_to_scale_and_sees_shape():
+    from endoar.depth.losses import scale_invariant_log
+
+    g = torch.Generator().manual_seed(0)
+    t = 0.05 + 0.3 * torch.rand(2, 1, 16, 16, generator=g)          # normalised: 1.3-8.8 mm
+    near, far = 0.01, 25.0
+    to_norm = lambda d: (d - near) / (far - near)                     # noqa: E731
+    scaled = to_norm(2.0 * (near + t * (far - near)))                 # the same map, twice as deep
+    assert float(scale_invariant_log(scaled, t, variance_focus=1.0)) == pytest.approx(0.0, abs=1e-3)
+    # lambda 0.85 keeps 15 % of the squared log scale: sqrt(0.15) * log 2
+    assert float(scale_invariant_log(scaled, t)) == pytest.approx(np.sqrt(0.15) * np.log(2.0), rel=1e-3)
+    flipped = torch.flip(t, dims=[-1])
+    assert float(scale_invariant_log(flipped, t, variance_focus=1.0)) > 0.1   # another shape
+    mask = torch.zeros_like(t)
+    mask[..., :8] = 1
+    noisy = t.clone()
+    noisy[..., 8:] = 0.9                                              # wrong only where not counted
+    assert float(scale_invariant_log(noisy, t, mask)) == pytest.approx(0.0, abs=2e-3)
+    out = L.depth_loss(scaled, t, w_si=0.5)
+    assert float(out["loss"]) == pytest.approx(float(L.depth_loss(scaled, t)["loss"]) + 0.5 * float(out["si"]), rel=1e-6)
+    with pytest.raises(ValueError, match="w_si"):
+        L.depth_loss(t, t, w_si=-1.0)

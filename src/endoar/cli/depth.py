@@ -74,6 +74,9 @@ def train(
     shading_prior: bool = typer.Option(False, "--shading-prior/--no-shading-prior",
                                        help="The net corrects the shading prior log(scale / sqrt(grey)) in log depth "
                                             "(zero-initialised: untrained, it is the brightness heuristic)."),
+    si_weight: float = typer.Option(0.0, "--si-weight", min=0.0, max=100.0,
+                                    help="Weight of a scale-invariant log-depth term added to the thesis loss "
+                                         "(Eigen et al. 2014; 0: the thesis loss alone)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Train a depth network with the thesis loss (lambda L1 + (1 - SSIM)/2 + gradient L1, lambda 0.1).
@@ -96,7 +99,8 @@ def train(
     result = train_depth(dirs, out, kind=kind.value, input_style=style, steps=steps, batch_size=batch, lr=lr, size=(w, h),
                          seed=seed, width=width, net_depth=net_depth, generator=generator, augment=augment,
                          invalid=invalid.value, checkpoint_every=checkpoint_every, resume=resume,
-                         progress=progress and not as_json, threads=threads, shading_prior=shading_prior)
+                         progress=progress and not as_json, threads=threads, shading_prior=shading_prior,
+                         si_weight=si_weight)
     if result.world_size > 1 and int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun only rank 0 reports
     emit(result.to_dict(), as_json, title="depth train")

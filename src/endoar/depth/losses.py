@@ -11,6 +11,9 @@
   a pixel outside `mask` contributes nothing, whatever the prediction or the target hold there (the
   SSIM's local statistics are normalised convolutions over the valid pixels of each window; a finite
   difference counts only where both of its pixels are valid). Identical maps give exactly 0.
+  Optional (`w_si > 0`, issue 12): the scale-invariant log error of Eigen et al. (2014) on the depth in mm,
+  which scores the shape of the depth map whatever its scale -- the part that carries over between anatomies
+  and to real frames, where the metric scale does not.
 * CycleGAN (Zhu et al. 2017, the thesis's real -> synthetic translator, section 4.2.2): least-squares
   adversarial terms (LSGAN, Mao et al. 2017: D pushed to 1 on real, 0 on fake; G pushes D(G(x)) to 1),
   the cycle-consistency L1 weighted by lambda_cycle = 10 (the thesis's lambda), and the optional
@@ -38,6 +41,7 @@ __all__ = [
     "ssim_map",
     "masked_ssim",
     "depth_loss",
+    "scale_invariant_log",
     "lsgan_loss",
     "cycle_loss",
     "CycleGANWeights",
@@ -167,8 +171,39 @@ def masked_ssim(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | N
     return (s * w).sum() / n
 
 
+def scale_invariant_log(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
+                        depth_range_mm=(0.01, 25.0), variance_focus: float = 0.85) -> torch.Tensor:
+    """Scale-invariant log error (Eigen et al. 2014), per image then averaged over the batch:
+
+        sqrt(mean(g^2) - variance_focus * mean(g)^2),  g = log d_pred - log d_true over the counted pixels,
+
+    with d = near + clamp(y, 0, 1) * (far - near) mm from the normalised maps. With variance_focus = 1 it is the
+    standard deviation of g: exactly 0 when the prediction is the target times any constant.
+
+    Args:
+        pred, target: (B, 1, H, W) normalised depth. mask: optional (B, 1, H, W), nonzero = counted.
+        depth_range_mm: (near, far) of the normalisation, mm.
+        variance_focus: lambda in [0, 1] (0.85: Lee et al. 2019's choice).
+    """
+    m = _check_pair(pred, target, mask)
+    near, far = (float(v) for v in depth_range_mm)
+    if not (0.0 <= variance_focus <= 1.0):
+        raise ValueError(f"variance_focus: expected 0 <= lambda <= 1, got {variance_focus}")
+    to_mm = lambda y: near + y.clamp(0.0, 1.0) * (far - near)  # noqa: E731
+    g = torch.log(to_mm(pred)) - torch.log(to_mm(_clean(target, m)))
+    g = torch.where(m > 0, g, torch.zeros_like(g))
+    n = m.flatten(1).sum(1)
+    mean = g.flatten(1).sum(1) / n.clamp(min=1.0)
+    mean_sq = (g * g).flatten(1).sum(1) / n.clamp(min=1.0)
+    per_image = torch.sqrt((mean_sq - variance_focus * mean * mean).clamp(min=1e-12))
+    counted = n > 0
+    if not bool(counted.any()):
+        return pred.new_zeros(())
+    return per_image[counted].mean()
+
+
 def depth_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, lam: float = THESIS_LAMBDA,
-               w_ssim: float = 1.0, w_grad: float = 1.0, data_range: float = 1.0) -> dict[str, torch.Tensor]:
+               w_ssim: float = 1.0, w_grad: float = 1.0, data_range: float = 1.0, w_si: float = 0.0) -> dict[str, torch.Tensor]:
     """The thesis's depth loss (DenseDepth): lam * L1 + w_ssim * (1 - SSIM) / 2 + w_grad * L_grad, masked.
 
     Args:
@@ -178,18 +213,25 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | No
         lam: weight of the L1 term (0.1, thesis section 4.3).
         w_ssim, w_grad: weights of the SSIM and gradient terms (1, DenseDepth).
         data_range: SSIM dynamic range (1 for [0, 1] depth).
+        w_si: weight of the scale-invariant log term (`scale_invariant_log`; 0: the thesis's loss alone).
 
     Returns:
-        {"loss": total, "l1", "ssim" (mean SSIM, not the loss term), "grad"}: 0-d tensors; "loss" is
-        differentiable. Identical inputs give loss 0.
+        {"loss": total, "l1", "ssim" (mean SSIM, not the loss term), "grad"} (+ "si" when w_si > 0): 0-d
+        tensors; "loss" is differentiable. Identical inputs give loss 0 (up to the SI term's 1e-6 floor).
     """
     if not (math.isfinite(lam) and lam >= 0):
         raise ValueError(f"lam: expected a finite weight >= 0, got {lam}")
+    if not (math.isfinite(w_si) and w_si >= 0):
+        raise ValueError(f"w_si: expected a finite weight >= 0, got {w_si}")
     l1 = masked_l1(pred, target, mask)
     ssim = masked_ssim(pred, target, mask, data_range=data_range)
     grad = gradient_l1(pred, target, mask)
     loss = lam * l1 + w_ssim * (1.0 - ssim) * 0.5 + w_grad * grad
-    return {"loss": loss, "l1": l1, "ssim": ssim, "grad": grad}
+    out = {"loss": loss, "l1": l1, "ssim": ssim, "grad": grad}
+    if w_si > 0:
+        out["si"] = scale_invariant_log(pred, target, mask)
+        out["loss"] = loss + w_si * out["si"]
+    return out
 
 
 # -- CycleGAN --------------------------------------------------------------------------------------------

@@ -369,6 +369,7 @@ def train_depth(
     command: str | None = None,
     on_log: Callable[[dict], None] | None = None,
     shading_prior: bool = False,
+    si_weight: float = 0.0,
 ) -> TrainResult:
     """Train a depth network (thesis loss, Adam) on twin datasets and write it to `out`.
 
@@ -400,6 +401,7 @@ def train_depth(
         command: the command line to record (default: this process's argv).
         on_log: called with each logged row (rank 0).
         shading_prior: the net corrects the shading prior in log depth (`endoar.depth.nets.DepthNet`).
+        si_weight: weight of the scale-invariant log term added to the thesis loss (`depth_loss(w_si=...)`).
 
     Returns:
         `TrainResult`.
@@ -459,6 +461,8 @@ def train_depth(
                     "size": [w, h], "seed": int(seed), "net": net.config, "augment": aug.to_dict() if aug else None,
                     "invalid": invalid, "lam": float(lam), "data": [str(d) for d in dirs], "world_size": ctx.world_size,
                     "generator": gen_source}
+        if si_weight:  # only when used, so earlier checkpoints still resume
+            settings["si_weight"] = float(si_weight)
         opt = torch.optim.Adam(net.parameters(), lr=lr)
         ckpt = checkpoint_path(out)
         start, rows, prev_seconds = 0, [], 0.0
@@ -507,7 +511,7 @@ def train_depth(
                 for g in opt.param_groups:
                     g["lr"] = cur_lr
                 pred = model(x)
-                terms = depth_loss(pred, y, m, lam=lam)
+                terms = depth_loss(pred, y, m, lam=lam, w_si=float(si_weight))
                 opt.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 opt.step()
