@@ -15,6 +15,7 @@ import pytest
 from endoar.cli.entry_points import main
 from endoar.depth.data import write_toy_dataset
 from endoar.depth.infer import WEIGHT_FILES, default_weights_dir
+from endoar.errors import DataError
 from endoar.twin.dataset import TwinDataset, encode_depth_png
 
 EVAL_KEYS = {"ssim", "ssim_std", "nrmse", "nrmse_std", "abs_rel", "rmse_mm", "delta1", "n_frames", "alignment"}
@@ -178,3 +179,25 @@ def test_feature_whole_field_of_view_scores(toy):
     near_where_far = evaluate(toy, estimator=_LookupEstimator(toy, 5.0), run_size=None).to_dict()
     assert near_where_far["nrmse"] == pytest.approx(0.0, abs=1e-6)  # the top level cannot see those pixels
     assert near_where_far["fov"]["nrmse"] > 0.01 and near_where_far["fov"]["ssim"] < 1.0 - 1e-3
+
+
+def test_feature_min_valid_keeps_enclosed_views(toy, tmp_path, capsys, tiny_model):
+    """`--min-valid F` keeps the frames whose share of ground-truth pixels (index.json valid_fraction) is >= F."""
+    from endoar.depth.evaluate import EvalFrames
+
+    fractions = [float(f["valid_fraction"]) for f in TwinDataset(toy).frames]
+    cut = float(np.median(fractions))
+    kept = EvalFrames(toy, min_valid_fraction=cut)
+    assert kept.indices == [i for i, f in enumerate(fractions) if f >= cut] and 0 < len(kept) < len(fractions)
+    for k in range(len(kept)):
+        _, depth, _ = kept[k]
+        assert np.isfinite(depth).mean() >= cut - 1e-6
+    assert EvalFrames(toy, min_valid_fraction=cut, max_frames=2).indices == [kept.indices[0], kept.indices[-1]]
+    d = run_json(capsys, ["depth", "eval", "--data", str(toy), "--path", "raw", "--model", str(tiny_model), "--input",
+                          "synthetic", "--min-valid", str(cut), "--threads", "1"])
+    assert d["n_frames"] == len(kept) and d["data"]["min_valid_fraction"] == pytest.approx(cut)
+    if max(fractions) < 1.0:
+        with pytest.raises(DataError, match="valid_fraction"):
+            EvalFrames(toy, min_valid_fraction=1.0)
+    with pytest.raises(ValueError, match="min_valid_fraction"):
+        EvalFrames(toy, min_valid_fraction=1.5)

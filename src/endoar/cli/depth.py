@@ -118,6 +118,9 @@ def evaluate_cmd(
                                         "depth as predicted, the thesis's protocol) or median (per-image median scaling)."),
     input_style: str = typer.Option("endoscopic", "--input", help="Twin style used as input: endoscopic (default) or synthetic."),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, max=1_000_000, help="Evaluate at most this many frames (evenly spaced)."),
+    min_valid: float = typer.Option(0.0, "--min-valid", min=0.0, max=1.0,
+                                    help="Twin datasets: only frames with at least this share of ground-truth pixels "
+                                         "(0.5: the enclosed views of an open CT surface such as iLADDER's)."),
     backend: Backend = typer.Option(Backend.torch, "--backend", help="torch or onnx."),
     resize: bool = typer.Option(True, "--resize/--no-resize", help="Run the nets at their training size (frames resized, "
                                 "depth resized back) instead of the data's size."),
@@ -144,7 +147,8 @@ def evaluate_cmd(
         if f is not None and not f.is_file():
             raise UserError(f"{name}: file {f} not found")
     result = evaluate(data, path=path.value, model=model, style_model=style_model, alignment=alignment.value,
-                      input_style=input_style, max_frames=frames, backend=backend.value, resize=resize, threads=threads)
+                      input_style=input_style, max_frames=frames, backend=backend.value, resize=resize, threads=threads,
+                      min_valid_fraction=min_valid)
     emit(result.to_dict(), as_json, title=f"depth eval ({path.value})")
 
 

@@ -87,6 +87,10 @@ class EvalFrames:
         root: the folder.
         input_style: twin style fed to the network ("endoscopic" default, or "synthetic").
         max_frames: keep at most this many, evenly spaced.
+        min_valid_fraction: twin datasets only: keep the frames whose share of pixels with ground truth
+            (`index.json` `valid_fraction`: a surface within the depth range) is at least this (0: all). On an
+            open CT surface such as iLADDER's, most views along the centreline look through the missing walls
+            into the void: 0.5 keeps the enclosed endoscopic views.
 
     Iterate `frames[i]` -> (rgb (H, W, 3) uint8, depth_mm (H, W) float32 NaN invalid, mask (H, W) bool
     or None). `camera` is the folder's `CameraModel` (None if a plain folder has no camera.json).
@@ -95,7 +99,8 @@ class EvalFrames:
         DataError: neither layout, unreadable or mismatched files.
     """
 
-    def __init__(self, root, input_style: str = "endoscopic", max_frames: int | None = None):
+    def __init__(self, root, input_style: str = "endoscopic", max_frames: int | None = None,
+                 min_valid_fraction: float = 0.0):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(f"data: folder {self.root} not found")
@@ -146,8 +151,18 @@ class EvalFrames:
                 self.mask = m > 0
             n = len(self._rgb)
         keep = np.arange(n)
-        if max_frames is not None and max_frames < n:
-            keep = np.unique(np.round(np.linspace(0, n - 1, int(max_frames))).astype(int))
+        self.min_valid_fraction = float(min_valid_fraction)
+        if not 0.0 <= self.min_valid_fraction <= 1.0:
+            raise ValueError(f"min_valid_fraction: expected 0 <= f <= 1, got {min_valid_fraction}")
+        if self.min_valid_fraction > 0:
+            if self.twin is None:
+                raise DataError(f"data: min_valid_fraction needs a twin dataset (its index.json), {self.root} is a folder")
+            fractions = np.array([float(f.get("valid_fraction", 1.0)) for f in self.twin.frames])
+            keep = keep[fractions >= self.min_valid_fraction]
+            if not len(keep):
+                raise DataError(f"data: no frame of {self.root} has valid_fraction >= {self.min_valid_fraction}")
+        if max_frames is not None and max_frames < len(keep):
+            keep = keep[np.unique(np.round(np.linspace(0, len(keep) - 1, int(max_frames))).astype(int))]
         self.indices = [int(i) for i in keep]
 
     def __len__(self) -> int:
@@ -182,7 +197,8 @@ class EvalFrames:
         return rgb, d, self.mask
 
     def describe(self) -> dict:
-        out = {"dir": str(self.root), "layout": self.kind, "frames": len(self), "input": self.input_style}
+        out = {"dir": str(self.root), "layout": self.kind, "frames": len(self), "input": self.input_style,
+               "min_valid_fraction": self.min_valid_fraction}
         if self.twin is not None:
             out.update({k: self.twin.index.get(k) for k in ("scene", "anatomy", "seed", "phantom_seed")})
         return out
@@ -290,7 +306,8 @@ class EvalResult:
 
 def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignment: str = "none",
              input_style: str = "endoscopic", max_frames: int | None = None, backend: str = "torch",
-             resize: bool = True, threads: int | None = None, estimator=None, run_size=None) -> EvalResult:
+             resize: bool = True, threads: int | None = None, estimator=None, run_size=None,
+             min_valid_fraction: float = 0.0) -> EvalResult:
     """Score a depth path on a folder (thesis Table 4.1 protocol; see module doc).
 
     Args:
@@ -305,6 +322,7 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
         threads: CPU threads.
         estimator: a ready `DepthEstimator` (then model/style_model/backend are ignored).
         run_size: (w, h) to run the nets at (overrides the training size).
+        min_valid_fraction: keep only twin frames with at least this share of ground-truth pixels (`EvalFrames`).
 
     Returns:
         `EvalResult`.
@@ -318,7 +336,7 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
     if alignment not in ALIGNMENTS:
         raise ValueError(f"alignment: expected one of {list(ALIGNMENTS)}, got {alignment!r}")
     t0 = time.perf_counter()
-    frames = EvalFrames(data_dir, input_style=input_style, max_frames=max_frames)
+    frames = EvalFrames(data_dir, input_style=input_style, max_frames=max_frames, min_valid_fraction=min_valid_fraction)
     info_models: dict = {}
     if estimator is None:
         estimator, info_models = build_estimator(path, model, style_model, backend=backend, threads=threads)
