@@ -13,10 +13,14 @@ with the 1-minute load average.
 Then the dataset path (issue 12): `write_dataset("nasal", N, 256x256, depth + both styles)` with the
 fast per-frame code against the reference (the code it replaced, `implementation="reference"`:
 `endoar.render.reference` and the old PNG settings), measured in the same run, alternating, with
-workers=1 and workers=2: whole-run frames/s (set-up included, as `twin dataset --json` reports),
-steady-state frames/s of the per-frame loop (render + queue the PNG writes, workers=1), per-stage
-CPU ms (ray casting, synthetic, endoscopic, PNG encoding) and the ratio fast / reference; and that the
-two paths wrote the same pixels. Writes DIR/render.json and prints a table.
+workers=1 and workers=2: whole-run frames/s (set-up included, as `twin dataset --json` reports as
+`frames_per_s`), write_dataset's own split of each run into set-up seconds (`setup_workers{1,2}_s`:
+phantom, renderer or the workers' scenes, trajectory) and the frames/s after it
+(`dataset_steady_workers{1,2}_fps`, its `steady_frames_per_s`), steady-state frames/s of the per-frame
+loop measured here (`steady_workers1_fps`: render + queue the PNG writes, workers=1, the next pose
+passed along as write_dataset does), per-stage CPU ms (ray casting, synthetic, endoscopic, PNG
+encoding) and the ratio fast / reference; and that the two paths wrote the same pixels. Writes
+DIR/render.json and prints a table.
 """
 
 from __future__ import annotations
@@ -118,7 +122,7 @@ def _stage_cpu_ms(implementation: str, size: int, n: int) -> dict:
         from endoar.render.shading import EndoscopicShader
 
         shader = EndoscopicShader(r.camera, r.endoscopic_style, r.seed)
-    params = _png_params(implementation)
+    params = {kind: _png_params(implementation, kind) for kind in ("rgb", "u16")}
     for i, pose in enumerate(traj.world_from_camera):
         g = tm("raycast", r._impl.render, pose)
         if implementation == "reference":
@@ -135,7 +139,7 @@ def _stage_cpu_ms(implementation: str, size: int, n: int) -> dict:
 
         def encode_all():
             for img in (cv2.cvtColor(syn, cv2.COLOR_RGB2BGR), cv2.cvtColor(endo, cv2.COLOR_RGB2BGR), depth):
-                cv2.imencode(".png", img, params)
+                cv2.imencode(".png", img, params["rgb" if img.dtype == np.uint8 else "u16"])
 
         tm("png", encode_all)
     scene.close()
@@ -155,11 +159,12 @@ def _steady_fps(implementation: str, size: int, n: int, out: Path) -> float:
     scene = _build_scene(config)
     traj, _ = dataset_trajectory(scene.anatomy, n, seed=1)
     writer = _FrameWriter(implementation=implementation)
-    _render_frame(scene, config, 0, traj.world_from_camera[0], writer)  # warm-up: texture, caches
+    poses = traj.world_from_camera
+    _render_frame(scene, config, 0, poses[0], writer, next_pose=poses[1])  # warm-up: texture, caches
     writer.drain()
     t0 = time.perf_counter()
-    for i in range(1, n):
-        _render_frame(scene, config, i, traj.world_from_camera[i], writer)
+    for i in range(1, n):  # as write_dataset's loop: the next pose goes along (the fast path ray casts it meanwhile)
+        _render_frame(scene, config, i, poses[i], writer, next_pose=poses[i + 1] if i + 1 < n else None)
     writer.close()
     seconds = time.perf_counter() - t0
     scene.close()
@@ -187,6 +192,10 @@ def bench_dataset(n: int, size: int, out: Path) -> dict:
                                   progress=False, implementation=impl)
                 res[impl][f"whole_run_workers{workers}_fps"] = round(s["frames_per_s"], 2)
                 res[impl][f"whole_run_workers{workers}_s"] = round(s["seconds"], 2)
+                # write_dataset's own split (issue 12): set-up (phantom, renderer or the workers' scenes, the
+                # trajectory) and the frames/s after it
+                res[impl][f"setup_workers{workers}_s"] = round(s["setup_s"], 2)
+                res[impl][f"dataset_steady_workers{workers}_fps"] = round(s["steady_frames_per_s"], 2)
         same = True
         for rel in sorted(p.relative_to(tmp / "reference_w1") for p in (tmp / "reference_w1").rglob("*.png")):
             imgs = [cv2.imread(str(tmp / d / rel), cv2.IMREAD_UNCHANGED) for d in ("reference_w1", "fast_w1", "fast_w2")]
@@ -197,7 +206,8 @@ def bench_dataset(n: int, size: int, out: Path) -> dict:
             res[impl]["stage_cpu_ms"] = _stage_cpu_ms(impl, size, min(n, 40))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    keys = ("whole_run_workers1_fps", "whole_run_workers2_fps", "steady_workers1_fps")
+    keys = ("whole_run_workers1_fps", "whole_run_workers2_fps", "steady_workers1_fps",
+            "dataset_steady_workers1_fps", "dataset_steady_workers2_fps")
     return {
         "scene": "nasal", "size": size, "frames": n, "styles": ["synthetic", "endoscopic"], "depth": True,
         **res,
@@ -309,8 +319,10 @@ def main(argv=None) -> int:
         )
     ds = results["dataset"]
     print(f"dataset path, nasal, {ds['size']}x{ds['size']}, depth + both styles, {ds['frames']} frames (fps; ratio fast/reference):")
-    for key in ("whole_run_workers1_fps", "whole_run_workers2_fps", "steady_workers1_fps"):
-        print(f"  {key:<24} reference {ds['reference'][key]:>7.1f}   fast {ds['fast'][key]:>7.1f}   x{ds['speedup'][key]:.2f}")
+    for key in ds["speedup"]:
+        print(f"  {key:<28} reference {ds['reference'][key]:>7.1f}   fast {ds['fast'][key]:>7.1f}   x{ds['speedup'][key]:.2f}")
+    print("  set-up s (workers 1, 2)      " + "   ".join(
+        f"{impl} {ds[impl]['setup_workers1_s']:.2f}, {ds[impl]['setup_workers2_s']:.2f}" for impl in ("reference", "fast")))
     print("  per-stage CPU ms/frame   " + "  ".join(f"{k} {ds['reference']['stage_cpu_ms'][k]:.1f} -> {v:.1f}"
                                                for k, v in ds["fast"]["stage_cpu_ms"].items()))
     print(f"  same pixels: {ds['same_pixels']}")

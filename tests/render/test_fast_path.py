@@ -94,3 +94,43 @@ def test_feature_powi_inplace_same_values(n):
 def test_exception_unknown_implementation():
     with pytest.raises(ValueError, match="implementation"):
         Renderer(trimesh.creation.icosphere(), CameraModel.from_fov(90.0, (16, 16)), backend="raycast", implementation="slow")
+
+
+def test_feature_prefetch_gives_the_same_frames():
+    """Ray casting queued ahead (`Renderer.prefetch`) gives the frames a plain render gives; a pose that was
+    not queued still renders; the reference path does not prefetch."""
+    camera = CameraModel.from_fov(100.0, (40, 32), dist=DIST)
+    meshes = _scene()
+    poses = _poses()
+    with Renderer(meshes, camera, backend="raycast", seed=3) as plain, Renderer(meshes, camera, backend="raycast", seed=3) as ahead:
+        assert ahead.prefetch(poses[0])
+        for i, pose in enumerate(poses):
+            if i + 1 < len(poses):
+                assert ahead.prefetch(poses[i + 1])
+            a, b = plain.render(pose, frame_index=i), ahead.render(pose, frame_index=i)
+            assert np.array_equal(a.depth_mm, b.depth_mm, equal_nan=True) and np.array_equal(a.normals_camera, b.normals_camera)
+            for name in a.rgb:
+                assert np.array_equal(a.rgb[name], b.rgb[name]), (name, i)
+        for pose in poses:  # more queued than kept: the oldest are dropped, nothing breaks
+            ahead.prefetch(pose)
+        assert len(ahead._prefetched) <= 2
+        assert np.array_equal(ahead.render(poses[0]).depth_mm, plain.render(poses[0]).depth_mm, equal_nan=True)
+    with Renderer(meshes, camera, backend="raycast", implementation="reference") as ref:
+        assert not ref.prefetch(poses[0])
+
+
+def test_feature_preloaded_texture_is_used_and_checked():
+    from endoar.render.shading import _PRELOADED_TEXTURES, make_mucosa_texture, preload_mucosa_texture
+
+    key = (12345, 64, 16.0, ())
+    levels = make_mucosa_texture(*key)
+    fake = (np.zeros((64, 64, 4), np.uint8), np.zeros((16, 16, 4), np.uint8))
+    try:
+        preload_mucosa_texture(key, fake)
+        got = make_mucosa_texture(seed=12345, size=64, period_mm=16.0)
+        assert not got[0].any() and got[0].shape == levels[0].shape
+    finally:
+        _PRELOADED_TEXTURES.pop(key, None)
+    assert np.array_equal(make_mucosa_texture(*key)[0], levels[0])
+    with pytest.raises(ValueError, match="levels"):
+        preload_mucosa_texture(key, (np.zeros((8, 8, 4), np.uint8), np.zeros((2, 2, 4), np.uint8)))

@@ -297,8 +297,8 @@ class RaycastBackend:
             normals: False skips the smooth normals (depth fast path; normals are then 0).
 
         Returns:
-            GBuffer with float64-exact hit points (smooth normals from embree's float32 barycentrics),
-            carrying planar float32 copies of points and normals for the shaders.
+            GBuffer with float64-exact hit points (smooth normals from embree's float32 barycentrics).
+            Thread-safe: `Renderer.prefetch` calls it on a background thread.
         """
         pose = check_transform(world_from_camera, name="world_from_camera")
         rot, origin = pose[:3, :3], pose[:3, 3]

@@ -2,7 +2,8 @@
 
 `Renderer(..., implementation="reference")` renders with these; the fast path (raycast.py,
 shading.py) is tested against them (tests/render/test_fast_path.py) and benchmarked against them in
-the same run (bench/bench_render.py). Verbatim copies of the old per-frame methods: do not optimise.
+the same run (bench/bench_render.py). Verbatim copies of the old per-frame methods and of the helpers
+they used that the fast path has since changed (`_planar`): do not optimise.
 """
 
 from __future__ import annotations
@@ -17,11 +18,17 @@ from endoar.render.shading import (
     EndoscopicShader,
     ExposureState,
     _dot,
-    _planar,
     encode_gamma,
 )
 
 __all__ = ["ReferenceRaycastBackend", "ReferenceEndoscopicShader", "reference_irradiance", "reference_shade_synthetic"]
+
+
+def _planar(a) -> np.ndarray:
+    """(h, w, 3) -> contiguous float32 (3, h, w), NaN -> 0 (the helper as it was before the fast path)."""
+    out = np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=np.float32), -1, 0))
+    np.nan_to_num(out, copy=False, nan=0.0)
+    return out
 
 
 def _light_terms(p, n, lights_camera):

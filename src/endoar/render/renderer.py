@@ -112,6 +112,8 @@ class Renderer:
         implementation: "fast" (default) or "reference": the per-frame ray casting and shading code
             as it was before the fast path (`endoar.render.reference`; same pixels, slower), for
             tests and benchmarks.
+        raycast_threads: threads the CPU ray caster splits each view's embree queries over (1 where
+            processes already keep the cores busy, as the dataset writer's workers do).
 
     Attributes:
         backend: "gl" or "raycast", the one in use.
@@ -132,6 +134,7 @@ class Renderer:
         endoscopic: EndoscopicStyle = EndoscopicStyle(),
         keep_exposure_state: bool = False,
         implementation: str = "fast",
+        raycast_threads: int = 2,
     ):
         if implementation not in IMPLEMENTATIONS:
             raise ValueError(f"implementation: expected one of {IMPLEMENTATIONS}, got {implementation!r}")
@@ -185,7 +188,9 @@ class Renderer:
 
                 self._impl = ReferenceRaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
             else:
-                self._impl = RaycastBackend(self.geometry, camera, self.near_mm, self.far_mm)
+                self._impl = RaycastBackend(self.geometry, camera, self.near_mm, self.far_mm, threads=raycast_threads)
+        self._prefetch_pool = None
+        self._prefetched: dict = {}  # pose bytes -> Future of the GBuffer
         self.backend = self._impl.name
         logger.debug("Renderer: %d faces in %d meshes, backend %s", self.geometry.n_faces, len(self.names), self.backend)
 
@@ -198,6 +203,44 @@ class Renderer:
     def render_gbuffer(self, world_from_camera) -> GBuffer:
         """Geometry only (camera-frame points, normals, ids, face ids) of one view."""
         return self._backend().render(world_from_camera)
+
+    def prefetch(self, world_from_camera) -> bool:
+        """Start ray casting a view on a background thread; the next `render` of the same pose (the same
+        float64 values) takes that G-buffer instead of casting again. The same computation, so the same
+        pixels; what it buys is overlap: the next view's ray casting (embree and numpy release the GIL)
+        runs while this thread shades the current one.
+
+        Only for the CPU ray caster on the fast path (a GL context belongs to its thread); elsewhere it
+        does nothing and returns False. At most two views wait; older ones are dropped.
+
+        Args:
+            world_from_camera: (4, 4) camera pose in the world (mesh) frame, mm.
+
+        Returns:
+            True when the view was queued (or already was).
+        """
+        if self.backend != "raycast" or self.implementation != "fast" or self._impl is None:
+            return False
+        pose = check_transform(world_from_camera, name="world_from_camera")
+        key = np.ascontiguousarray(pose, dtype=np.float64).tobytes()
+        if key in self._prefetched:
+            return True
+        if self._prefetch_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._prefetch_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render-prefetch")
+        while len(self._prefetched) >= 2:
+            self._prefetched.pop(next(iter(self._prefetched))).cancel()
+        self._prefetched[key] = self._prefetch_pool.submit(self._impl.render, pose)
+        return True
+
+    def _gbuffer(self, pose) -> GBuffer:
+        """The view's G-buffer: a prefetched one when queued for this pose, else cast now."""
+        if self._prefetched:
+            future = self._prefetched.pop(np.ascontiguousarray(pose, dtype=np.float64).tobytes(), None)
+            if future is not None:
+                return future.result()
+        return self._backend().render(pose)
 
     def render_depth(self, world_from_camera) -> np.ndarray:
         """Fast path: (h, w) float32 z-depth, mm, NaN where no surface."""
@@ -224,7 +267,7 @@ class Renderer:
             if st not in STYLES:
                 raise ValueError(f"styles: expected names from {STYLES}, got {st!r}")
         pose = check_transform(world_from_camera, name="world_from_camera")
-        g = self._backend().render(pose)
+        g = self._gbuffer(pose)
         rgb, albedo, points_world = {}, None, None
         if self.implementation == "reference":
             from endoar.render.reference import ReferenceEndoscopicShader, reference_shade_synthetic
@@ -277,6 +320,12 @@ class Renderer:
 
     def close(self) -> None:
         """Release GL resources / worker threads. Idempotent."""
+        pool, self._prefetch_pool = getattr(self, "_prefetch_pool", None), None
+        if pool is not None:
+            for future in self._prefetched.values():
+                future.cancel()
+            self._prefetched.clear()
+            pool.shutdown(wait=True)
         if self._impl is not None:
             self._impl.close()
             self._impl = None

@@ -44,6 +44,7 @@ __all__ = [
     "shade_synthetic",
     "encode_gamma",
     "make_mucosa_texture",
+    "preload_mucosa_texture",
 ]
 
 logger = logging.getLogger(__name__)
@@ -67,16 +68,37 @@ def light_positions_camera(light_offsets_mm) -> np.ndarray:
     return check_shape(light_offsets_mm, "L 3", name="light_offsets_mm").astype(np.float32)
 
 
-def _planar(a) -> np.ndarray:
-    """(h, w, 3) -> contiguous float32 (3, h, w), NaN -> 0 (fast per-component arithmetic)."""
-    out = np.ascontiguousarray(np.moveaxis(np.asarray(a, dtype=np.float32), -1, 0))
-    np.nan_to_num(out, copy=False, nan=0.0)
+def _planar(a, mask=None) -> np.ndarray:
+    """(h, w, C) -> contiguous float32 (C, h, w) in one strided cast.
+
+    Without `mask`, NaN -> 0 (and +-inf -> +-float32 max, as `np.nan_to_num`). With `mask` ((h, w)
+    bool, a G-buffer's valid pixels, where points and normals are finite by the G-buffer's contract),
+    the pixels outside it are set to 0: the same values, without scanning the image for NaN.
+    """
+    a = np.asarray(a)
+    out = np.empty((a.shape[-1],) + a.shape[:-1], dtype=np.float32)
+    np.copyto(out, np.moveaxis(a, -1, 0), casting="unsafe")
+    if mask is None:
+        np.nan_to_num(out, copy=False, nan=0.0)
+    elif not mask.all():
+        out[:, ~mask] = 0.0
     return out
 
 
 def _dot(a, b):
     """Per-pixel dot product of planar (3, h, w) arrays."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _dot_into(a, b, out, tmp):
+    """`_dot(a, b)` into `out` with one scratch plane `tmp` ((h, w) float32): the same float32 operations
+    in the same order ((a0 b0 + a1 b1) + a2 b2), without the temporaries."""
+    np.multiply(a[0], b[0], out=out)
+    np.multiply(a[1], b[1], out=tmp)
+    out += tmp
+    np.multiply(a[2], b[2], out=tmp)
+    out += tmp
+    return out
 
 
 def _light_terms(p, n, lights_camera):
@@ -88,12 +110,14 @@ def _light_terms(p, n, lights_camera):
         lights_camera: (L, 3) light positions, mm.
     """
     out = []
+    tmp = np.empty(p.shape[1:], dtype=np.float32)
     for light in np.asarray(lights_camera, dtype=np.float32):
         vec = light[:, None, None] - p
-        r2 = np.maximum(_dot(vec, vec), np.float32(1e-8))
-        inv_r2 = 1.0 / r2
-        vec *= np.sqrt(inv_r2)
-        cos = _dot(n, vec)
+        inv_r2 = _dot_into(vec, vec, np.empty_like(tmp), tmp)
+        np.maximum(inv_r2, np.float32(1e-8), out=inv_r2)
+        np.divide(np.float32(1.0), inv_r2, out=inv_r2)
+        vec *= np.sqrt(inv_r2, out=tmp)
+        cos = _dot_into(n, vec, np.empty_like(tmp), tmp)
         np.maximum(cos, 0.0, out=cos)
         out.append((vec, cos, inv_r2))
     return out
@@ -113,14 +137,16 @@ class FrameLighting:
     __slots__ = ("pc", "n", "mask", "all_valid", "lights", "irradiance")
 
     def __init__(self, points_camera, normals_camera, mask, lights_camera):
-        self.pc = _planar(points_camera)
-        self.n = _planar(normals_camera)
+        mask = np.asarray(mask, dtype=bool)
+        self.pc = _planar(points_camera, mask)
+        self.n = _planar(normals_camera, mask)
         self.mask = mask
         self.all_valid = bool(mask.all())
         self.lights = _light_terms(self.pc, self.n, lights_camera)
         e = np.zeros(mask.shape, dtype=np.float32)
+        tmp = np.empty(mask.shape, dtype=np.float32)
         for _, cos, inv_r2 in self.lights:
-            e += cos * inv_r2
+            e += np.multiply(cos, inv_r2, out=tmp)
         if not self.all_valid:
             e[~mask] = 0.0
         self.irradiance = e
@@ -357,7 +383,27 @@ class EndoscopicStyle:
         )
 
 
-@functools.lru_cache(maxsize=4)
+_PRELOADED_TEXTURES: dict = {}  # (seed, size, period_mm, style_key) -> (level0, level1), see preload_mucosa_texture
+
+
+def preload_mucosa_texture(key: tuple, levels) -> None:
+    """Make `make_mucosa_texture(*key)` return `levels` in this process without computing them (the
+    dataset writer makes the texture once and sends it to its worker processes).
+
+    Args:
+        key: (seed, size, period_mm, style_key), as `make_mucosa_texture` takes them.
+        levels: (level0 (size, size, 4) uint8, level1 (size/4, size/4, 4) uint8), as it returns them.
+    """
+    seed, size, period_mm, style_key = key
+    level0, level1 = (np.asarray(x, dtype=np.uint8) for x in levels)
+    n = int(size)
+    if level0.shape != (n, n, 4) or level1.shape != (max(n // 4, 1), max(n // 4, 1), 4):
+        raise ValueError(f"levels: expected ({n}, {n}, 4) and ({n // 4}, {n // 4}, 4) uint8, got {level0.shape}, {level1.shape}")
+    level0.setflags(write=False)
+    level1.setflags(write=False)
+    _PRELOADED_TEXTURES[(int(seed), n, float(period_mm), tuple(style_key))] = (level0, level1)
+
+
 def make_mucosa_texture(seed: int = 0, size: int = 1024, period_mm: float = 16.0, style_key: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
     """The periodic mucosa texture (two mip levels), cached per (seed, size, period, style colours).
 
@@ -372,6 +418,13 @@ def make_mucosa_texture(seed: int = 0, size: int = 1024, period_mm: float = 16.0
     Returns:
         (level0 (size, size, 4) uint8, level1 (size/4, size/4, 4) uint8).
     """
+    key = (int(seed), int(size), float(period_mm), tuple(style_key))
+    pre = _PRELOADED_TEXTURES.get(key)
+    return pre if pre is not None else _make_mucosa_texture(*key)
+
+
+@functools.lru_cache(maxsize=4)
+def _make_mucosa_texture(seed: int, size: int, period_mm: float, style_key: tuple) -> tuple[np.ndarray, np.ndarray]:
     style = EndoscopicStyle(**dict(style_key)) if style_key else EndoscopicStyle()
     rng = np.random.default_rng([int(seed), 0x7E57])
     n = int(size)
@@ -552,11 +605,12 @@ class EndoscopicShader:
         levels = [(self._tex0f, self.tex0.shape[0])] + ([(self._tex1f, self.tex1.shape[0])] if mix1 is not None else [])
         out = None
         inv_period = np.float32(1.0 / self.style.texture_period_mm)
+        u, v, tmp = (np.empty(p.shape[1:], np.float32) for _ in range(3))
         for k, (a0, a1) in enumerate(self._plane_axes):
-            u = (p[a0] + self._plane_offsets[k, 0]) * inv_period
-            v = (p[a1] + self._plane_offsets[k, 1]) * inv_period
-            u -= np.floor(u)
-            v -= np.floor(v)
+            for x, a, off in ((u, a0, self._plane_offsets[k, 0]), (v, a1, self._plane_offsets[k, 1])):
+                np.add(p[a], off, out=x)  # (p + offset) / period, wrapped to [0, 1)
+                x *= inv_period
+                x -= np.floor(x, out=tmp)
             acc = None
             for li, (tex, size) in enumerate(levels):
                 smp = cv2.split(cv2.remap(tex, u * np.float32(size), v * np.float32(size), cv2.INTER_LINEAR,
@@ -610,16 +664,29 @@ class EndoscopicShader:
         all_valid = lighting.all_valid
         pose = np.asarray(world_from_camera, dtype=np.float64)
         rot, t = pose[:3, :3], pose[:3, 3]
-        points_world = gbuffer.points_camera @ rot.T + t
+        points_world = np.matmul(gbuffer.points_camera, rot.T)
+        points_world += t
         pc, n = lighting.pc, lighting.n
+        tmp = np.empty((h, w), np.float32)
         r32 = rot.astype(np.float32)
-        nw = np.stack([r32[i, 0] * n[0] + r32[i, 1] * n[1] + r32[i, 2] * n[2] for i in range(3)])  # world normals
+        nw = np.empty_like(n)  # world normals: R n, row by row ((r0 n0 + r1 n1) + r2 n2)
+        for i in range(3):
+            np.multiply(n[0], r32[i, 0], out=nw[i])
+            nw[i] += np.multiply(n[1], r32[i, 1], out=tmp)
+            nw[i] += np.multiply(n[2], r32[i, 2], out=tmp)
         # view vector and the footprint of a pixel on the surface: z / f / |cos(view, normal)|
-        inv_dist = 1.0 / np.maximum(np.sqrt(_dot(pc, pc)), np.float32(1e-9))
-        view = pc * -inv_dist
-        cos_v = np.abs(_dot(n, view))
-        footprint = pc[2] * np.float32(self._footprint_scale) / np.maximum(cos_v, np.float32(0.25))
-        tex = self._albedo_planar(_planar(points_world), nw, footprint)
+        neg_inv_dist = _dot_into(pc, pc, np.empty_like(tmp), tmp)
+        np.sqrt(neg_inv_dist, out=neg_inv_dist)
+        np.maximum(neg_inv_dist, np.float32(1e-9), out=neg_inv_dist)
+        np.divide(np.float32(1.0), neg_inv_dist, out=neg_inv_dist)
+        np.negative(neg_inv_dist, out=neg_inv_dist)
+        view = pc * neg_inv_dist
+        cos_v = _dot_into(n, view, neg_inv_dist, tmp)
+        np.abs(cos_v, out=cos_v)
+        np.maximum(cos_v, np.float32(0.25), out=cos_v)
+        footprint = pc[2] * np.float32(self._footprint_scale)
+        footprint /= cos_v
+        tex = self._albedo_planar(_planar(points_world, mask), nw, footprint)
         alb, wet = tex[:3], tex[3]
         if not all_valid:
             for c in range(3):
@@ -630,10 +697,16 @@ class EndoscopicShader:
         spec = np.zeros((h, w), np.float32)
         shin, sheen_shin = int(round(s.shininess)), int(round(s.sheen_shininess))
         f_spec, f_sheen = np.float32(s.specular), np.float32(s.sheen)
+        half = np.empty_like(view)
+        inv_len = np.empty_like(tmp)
         for ldir, cos, inv_r2 in lighting.lights:
-            half = ldir + view
-            half *= 1.0 / np.maximum(np.sqrt(_dot(half, half)), np.float32(1e-9))
-            nh = _dot(n, half)
+            np.add(ldir, view, out=half)
+            _dot_into(half, half, inv_len, tmp)
+            np.sqrt(inv_len, out=inv_len)
+            np.maximum(inv_len, np.float32(1e-9), out=inv_len)
+            np.divide(np.float32(1.0), inv_len, out=inv_len)
+            half *= inv_len
+            nh = _dot_into(n, half, np.empty_like(tmp), tmp)
             np.clip(nh, 0.0, 1.0, out=nh)
             nh *= cos > 0
             a = _powi(nh, shin, inplace=False)

@@ -16,8 +16,11 @@ docs/dataset_format.md; in short:
     ids/000000.png        (optional) mesh id + 1, uint16, 0 = none
 
 Frames are sharded over worker processes by index (each worker builds its own scene and GL context;
-'spawn' start method) and streamed to disk; the same seed gives bit-identical files whatever the
-number of workers, since every random choice is keyed by (seed, frame index).
+'spawn' start method; the parent makes the mucosa texture once and sends it along) and streamed to
+disk; the same seed gives bit-identical files whatever the number of workers, since every random
+choice is keyed by (seed, frame index). In one process, the next frame's ray casting runs on a
+background thread while the current frame is shaded (`Renderer.prefetch`), and the PNGs are encoded
+on another (`_FrameWriter`).
 """
 
 from __future__ import annotations
@@ -55,18 +58,27 @@ _STYLES = ("synthetic", "endoscopic")
 _PNG_PARAMS: dict = {}  # implementation -> cv2.imwrite parameters, filled lazily (cv2 constants)
 
 
-def _png_params(implementation: str = "fast"):
-    """PNG encoder settings: zlib level 1 and, on the fast path, the 'sub' row filter only (measured
-    ~1.6x faster to encode than libpng's adaptive filter choice here, files ~5-10 % larger; lossless
-    either way, so the decoded pixels are the same)."""
-    if implementation not in _PNG_PARAMS:
+def _png_params(implementation: str = "fast", kind: str = "rgb"):
+    """PNG encoder settings (lossless either way, so the decoded pixels are the same).
+
+    Reference: zlib level 1, libpng's adaptive row filter. Fast path: zlib level 1 with the 'up' row
+    filter only and, for 8-bit colour images (`kind="rgb"`), zlib's run-length strategy (Z_RLE); depth,
+    normals and ids (`kind="u16"`) keep the default strategy (RLE makes those ~40 % larger). Measured
+    here on the nasal dataset at 256x256: 6.1 ms instead of 10 ms per frame for the three PNGs (the
+    earlier 'sub'-only setting: 6.9 ms), files about the size of the reference's (RGB 5-10 % smaller,
+    depth 7 % smaller).
+    """
+    key = (implementation, kind)
+    if key not in _PNG_PARAMS:
         import cv2
 
         params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
         if implementation == "fast" and hasattr(cv2, "IMWRITE_PNG_FILTER"):
-            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-        _PNG_PARAMS[implementation] = params
-    return _PNG_PARAMS[implementation]
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+            if kind == "rgb":
+                params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+        _PNG_PARAMS[key] = params
+    return _PNG_PARAMS[key]
 
 
 # ---------------------------------------------------------------------- encodings
@@ -172,12 +184,23 @@ def _worker_init(config: dict) -> None:
     import logging as _logging
 
     _logging.getLogger("endoar").setLevel(config.get("log_level", _logging.WARNING))
+    if config.get("implementation", "fast") == "fast":
+        # one busy thread per worker process: cv2's own thread pool would only oversubscribe the cores
+        import cv2
+
+        cv2.setNumThreads(1)
+    textures = config.get("textures")
+    if textures:  # rendered once by the parent: each worker would otherwise spend ~1 s on the FFTs
+        from endoar.render.shading import preload_mucosa_texture
+
+        for key, levels in textures:
+            preload_mucosa_texture(key, levels)
     _WORKER["scene"] = _build_scene(config)
     _WORKER["config"] = config
+    _WORKER["ready"] = time.monotonic()
 
 
 def _build_scene(config: dict):
-    from endoar.twin.endoscope import VirtualEndoscope
     from endoar.twin.scene import TwinScene, load_scene_anatomy
 
     factory = config.get("scene_factory")
@@ -189,6 +212,8 @@ def _build_scene(config: dict):
     scope, options = _scope_and_style(config)
     if config.get("implementation", "fast") != "fast":
         options["implementation"] = config["implementation"]
+    elif int(config.get("workers", 1)) > 1:
+        options["raycast_threads"] = 1  # the processes already keep the cores busy
     return TwinScene(anatomy, scope, backend=config["backend"], seed=config["seed"], **options)
 
 
@@ -212,7 +237,7 @@ class _FrameWriter:
     def __init__(self, max_pending: int = 4, implementation: str = "fast"):
         from concurrent.futures import ThreadPoolExecutor
 
-        self._params = _png_params(implementation)
+        self._params = {kind: _png_params(implementation, kind) for kind in ("rgb", "u16")}
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-png")
         self._pending: list = []
         self._max = int(max_pending)
@@ -234,20 +259,32 @@ class _FrameWriter:
 
 
 def _write_pngs(jobs: list[tuple[Path, np.ndarray]], params=None) -> None:
+    """Write each (path, image): uint8 images with the "rgb" settings of `_png_params`, others "u16".
+    `params`: a dict kind -> cv2 parameters, or one parameter list for every image."""
     import cv2
 
-    params = _png_params() if params is None else params
+    if params is None:
+        params = {kind: _png_params("fast", kind) for kind in ("rgb", "u16")}
     for path, img in jobs:
-        if not cv2.imwrite(str(path), img, params):
+        p = params.get("rgb" if img.dtype == np.uint8 else "u16") if isinstance(params, dict) else params
+        if not cv2.imwrite(str(path), img, p):
             raise DataError(f"could not write {path}")
 
 
-def _render_frame(scene, config: dict, i: int, pose: np.ndarray, writer: _FrameWriter) -> dict:
-    """Render frame i, queue its files for writing, return its index record."""
+def _render_frame(scene, config: dict, i: int, pose: np.ndarray, writer: _FrameWriter, next_pose=None) -> dict:
+    """Render frame i, queue its files for writing, return its index record.
+
+    `next_pose`: the pose of the frame rendered after this one, when known: its ray casting starts on a
+    background thread meanwhile (`Renderer.prefetch`; the same G-buffer, so the same pixels).
+    """
     import cv2
 
     out = Path(config["out"])
     name = _frame_names(i)
+    renderer = getattr(scene, "renderer", None)
+    prefetch = getattr(renderer, "prefetch", None) if next_pose is not None else None
+    if prefetch is not None:
+        prefetch(next_pose)  # ray cast the next view on the renderer's thread while this one is shaded
     frame = scene.render(pose, frame_index=i, styles=tuple(config["styles"]))
     entry = {"index": i, "backend": getattr(frame, "backend", ""),
              "visible_structure_ids": [int(v) for v in frame.visible_structure_ids],
@@ -269,13 +306,40 @@ def _render_frame(scene, config: dict, i: int, pose: np.ndarray, writer: _FrameW
     return entry
 
 
-def _worker_task(task: tuple[list[int], np.ndarray]) -> list[dict]:
-    """Render and write one chunk of consecutive frames; returns after its files are on disk."""
+def _worker_task(task: tuple[list[int], np.ndarray]) -> tuple[list[dict], dict]:
+    """Render and write one chunk of consecutive frames; returns after its files are on disk.
+
+    Returns:
+        (index records, timing {"pid", "ready", "start", "end"}: time.monotonic() s of the worker's
+        scene being ready and of this chunk's start and end; CLOCK_MONOTONIC is one clock for all
+        processes on a host, so the parent compares them).
+    """
     indices, poses = task
+    t0 = time.monotonic()
     writer = _WORKER.setdefault("writer", _FrameWriter(implementation=_WORKER["config"].get("implementation", "fast")))
     entries = [_render_frame(_WORKER["scene"], _WORKER["config"], i, p, writer) for i, p in zip(indices, poses)]
     writer.drain()
-    return entries
+    import os
+
+    return entries, {"pid": os.getpid(), "ready": _WORKER.get("ready", t0), "start": t0, "end": time.monotonic()}
+
+
+def _steady_state(timings: list[dict], t_end: float) -> tuple[float, float]:
+    """(setup end, frames/s after it) of a sharded run from its chunks' timings.
+
+    Set-up ends when the last worker has its scene; the frames/s count each chunk's frames in
+    proportion to the part of its span after that moment.
+    """
+    ready = max(t["ready"] for t in timings)
+    frames = 0.0
+    for t in timings:
+        span = t["end"] - t["start"]
+        if t["start"] >= ready or span <= 0:
+            frames += t["frames"] if t["end"] > ready else 0.0
+        else:
+            frames += t["frames"] * max(0.0, t["end"] - ready) / span
+    seconds = t_end - ready
+    return ready, (frames / seconds if seconds > 0 else float("nan"))
 
 
 def _prepare_out(out: Path) -> None:
@@ -300,6 +364,16 @@ def _parse_size(size) -> tuple[int, int]:
     if w < 8 or h < 8 or w > 4096 or h > 4096:
         raise ValueError(f"size: expected width and height in [8, 4096] px, got {size!r}")
     return w, h
+
+
+def _dataset_texture(config: dict):
+    """((seed, texels, period, style key), (level0, level1)): the mucosa texture the workers' shaders
+    will use, made once here (`make_mucosa_texture`) and sent to them (`preload_mucosa_texture`)."""
+    from endoar.render.shading import EndoscopicStyle, _style_key, make_mucosa_texture
+
+    style = _scope_and_style(config)[1].get("endoscopic", EndoscopicStyle())
+    key = (int(config["seed"]), int(style.texture_px), float(style.texture_period_mm), _style_key(style))
+    return key, make_mucosa_texture(*key)
 
 
 def write_dataset(
@@ -350,14 +424,19 @@ def write_dataset(
             endoscopic style drawn from a wide family: `_scope_and_style`; recorded in index.json).
 
     Returns:
-        {"frames", "frames_per_s", "out", "seconds", "backend"}: frames/s over the whole call
-        (scene set-up included).
+        {"frames", "frames_per_s", "out", "seconds", "backend", "setup_s", "render_s",
+        "steady_frames_per_s", "workers"}: `frames_per_s` over the whole call (scene set-up included,
+        as before); `setup_s` from the call until the scene is ready (phantom meshing, renderer, the
+        trajectory; with workers > 1 until the last worker has built its scene), `render_s` after
+        it, `steady_frames_per_s` the frames/s after set-up (with workers > 1 each chunk's frames count
+        in proportion to its time after the last worker was ready).
 
     Raises:
         DataError: unknown scene, unusable output folder, missing scene data.
         ValueError: bad counts or sizes.
     """
     t_start = time.perf_counter()
+    t_start_mono = time.monotonic()
     from endoar.render.shading import EndoscopicStyle
     from endoar.twin.scene import SCENES, load_scene_anatomy
 
@@ -390,12 +469,14 @@ def write_dataset(
         "scene_factory": scene_factory, "log_level": logging.getLogger("endoar").getEffectiveLevel(),
         "implementation": implementation, "appearance": appearance,
     }
+    pool = None
     if workers == 1:
         main_scene = _build_scene(config)
         anatomy, endoscope = main_scene.anatomy, main_scene.endoscope
     else:
         # the workers build their own scene (and GL context) from this anatomy, sent once to each
         main_scene = None
+        config["workers"] = workers
         if scene_factory is not None:
             probe = scene_factory(config)
             anatomy, endoscope = probe.anatomy, probe.endoscope
@@ -407,23 +488,30 @@ def write_dataset(
             endoscope, _ = _scope_and_style(config)
             # a fresh copy drops cached query structures, so the pickle stays small
             config["anatomy"] = anatomy.replace() if hasattr(anatomy, "replace") else anatomy
-    traj, traj_settings = dataset_trajectory(anatomy, n, seed=int(seed), rate_hz=rate_hz,
-                                             flythrough_fraction=flythrough_fraction)
-    endoscope.camera.save_json(out / "camera.json")
-    traj.to_tum(out / "poses.tum")
-
+            if "endoscopic" in styles and implementation == "fast":
+                config["textures"] = [_dataset_texture(config)]
+        # start the workers now: they import and build their scenes while the trajectory is computed here
+        pool = mp.get_context(start_method).Pool(workers, initializer=_worker_init, initargs=(config,))
     entries: list[dict] = []
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n, desc=f"twin {scene_name}", unit="frame", dynamic_ncols=True)
+    timings: list[dict] = []
     try:
+        traj, traj_settings = dataset_trajectory(anatomy, n, seed=int(seed), rate_hz=rate_hz,
+                                                 flythrough_fraction=flythrough_fraction)
+        endoscope.camera.save_json(out / "camera.json")
+        traj.to_tum(out / "poses.tum")
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, desc=f"twin {scene_name}", unit="frame", dynamic_ncols=True)
         if main_scene is not None:
             writer = _FrameWriter(implementation=implementation)
+            poses = traj.world_from_camera
+            t_ready = time.monotonic()
             try:
                 for i in range(n):
-                    entries.append(_render_frame(main_scene, config, i, traj.world_from_camera[i], writer))
+                    entries.append(_render_frame(main_scene, config, i, poses[i], writer,
+                                                 next_pose=poses[i + 1] if i + 1 < n else None))
                     if bar:
                         bar.update(1)
             finally:
@@ -433,17 +521,23 @@ def write_dataset(
                     close = getattr(main_scene, "close", None)
                     if close:
                         close()
+            t_end = time.monotonic()
+            steady_fps = n / (t_end - t_ready) if t_end > t_ready else float("nan")
         else:
-            ctx = mp.get_context(start_method)
             size_chunk = max(1, min(8, n // (2 * workers) or 1))
             starts = range(0, n, size_chunk)
             tasks = ((list(range(a, min(n, a + size_chunk))), traj.world_from_camera[a:a + size_chunk]) for a in starts)
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(config,)) as pool:
-                for chunk_entries in pool.imap(_worker_task, tasks):
-                    entries.extend(chunk_entries)
-                    if bar:
-                        bar.update(len(chunk_entries))
+            for chunk_entries, timing in pool.imap(_worker_task, tasks):
+                entries.extend(chunk_entries)
+                timings.append({**timing, "frames": len(chunk_entries)})
+                if bar:
+                    bar.update(len(chunk_entries))
+            t_end = time.monotonic()
+            t_ready, steady_fps = _steady_state(timings, t_end)
     finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
         if bar:
             bar.close()
     seconds = time.perf_counter() - t_start
@@ -486,14 +580,20 @@ def write_dataset(
         "frames": entries,
     }
     (out / "index.json").write_text(json.dumps(index, indent=1))
+    setup_s = max(0.0, t_ready - t_start_mono)
     summary = {
         "frames": n,
         "frames_per_s": n / seconds if seconds > 0 else float("nan"),
         "out": str(out),
         "seconds": seconds,
         "backend": backend_used,
+        "setup_s": setup_s,
+        "render_s": max(0.0, t_end - t_ready),
+        "steady_frames_per_s": steady_fps,
+        "workers": workers,
     }
-    logger.info("dataset: %d frames in %.1f s (%.1f frames/s) -> %s", n, seconds, summary["frames_per_s"], out)
+    logger.info("dataset: %d frames in %.1f s (%.1f frames/s; set-up %.1f s, then %.1f frames/s) -> %s", n, seconds,
+                summary["frames_per_s"], setup_s, steady_fps, out)
     return summary
 
 
