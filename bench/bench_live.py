@@ -11,17 +11,30 @@ rest of the loop costs). Note the oracle's "inference" takes ~1 ms, so it runs d
 filter on every frame, while a network path skips frames while it is busy (latest value kept).
 
 Budget checked: the live pipeline with depth under ~1.5 GB RSS (brief), capture-to-display and
-capture-to-depth next to the thesis's 110 / 210 ms (section 4.4.2, GTX 1080Ti), and the chain's throughput:
-`processing_fps` = 1000 / mean per-frame CPU time of the chain without the twin's rendering, the depth
-inference included on the frames that start one (measured, in one process: a lower bound on a machine where
-depth has its own core), against the bar of 30 frames/s at a 512 x 512 overlay with 256 x 256 depth.
-Latencies here are measured (the inference's measured compute time on the simulated clock), not modelled.
+capture-to-depth next to the thesis's 110 / 210 ms (section 4.4.2, GTX 1080Ti), and the chain's throughput
+against the bar of 30 frames/s at a 512 x 512 overlay with 256 x 256 depth, two ways:
+- `processing_fps` = 1000 / mean per-frame time of the chain without the twin's rendering, the depth
+  inference (and the temporal filter, once per inference) included on the frames that start one (measured
+  with the wall clock, in one process: a lower bound on a machine where depth has its own core);
+- `display_fps` = 1000 / mean per-frame time of the display stages only (`chain.DISPLAY_STAGES`: sync, warp,
+  annotations, guidance, overlay): what the chain's own thread spends per frame when the depth runs on its
+  worker thread (`ARPipeline.start()`, the wall-clock runner), the inference beside it.
+`*_cpu` keys are the same from the process's CPU time (`time.process_time` around `ARPipeline.process`, all
+threads): less sensitive to other processes on a shared machine. Latencies here are measured (the
+inference's measured compute time on the simulated clock), not modelled.
+
+`--baseline-src DIR` runs every path a second time, interleaved, with `DIR/src` first on the path (e.g. a copy
+of the tree before a change) and writes both, with the ratios new / baseline.
 
 Writes OUT/live.json: {"paths": {"fused": {"stages": {name: {"p50_ms", "p95_ms"}}, "capture_to_display_p50_ms",
- "capture_to_depth_p50_ms", "frame_cpu_p50_ms", "peak_rss_mb", "n_frames", "annotation_rpe_mm"}, "fused_onnx": {...},
- "oracle": {...}}, "onnx_over_torch", "rss_under_1500mb", "thesis_ms", "size", "load_avg_1min"}
+ "capture_to_depth_p50_ms", "frame_cpu_p50_ms", "frame_cpu_p95_ms", "processing_fps", "display_ms_p50",
+ "display_ms_p95", "display_fps", "frame_process_cpu_p50_ms", "processing_fps_cpu", "peak_rss_mb", "n_frames",
+ "annotation_rpe_mm"}, "fused_onnx": {...}, "oracle": {...}}, "processing_fps_over_30", "display_fps_over_30",
+ "onnx_over_torch", "rss_under_1500mb", "thesis_ms", "size", "load_avg_1min"[, "baseline": {"src", "paths"},
+ "new_over_baseline": {path: {"processing_fps", "display_fps", "processing_fps_cpu", "stage_p50": {name}}}]}
 
 Usage: python bench/bench_live.py --out out/bench [--quick] [--size 512x512] [--depth-size 256x256] [--frames 120]
+       [--baseline-src DIR]
 """
 
 from __future__ import annotations
@@ -44,6 +57,7 @@ def _one(run: str, size: tuple[int, int], frames: int, depth_size: tuple[int, in
 
     from endoar.experiments.stability import follow_scripted_annotation
     from endoar.pipeline.build import twin_runner
+    from endoar.pipeline.chain import DISPLAY_STAGES
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
 
@@ -58,10 +72,25 @@ def _one(run: str, size: tuple[int, int], frames: int, depth_size: tuple[int, in
             estimator = DepthEstimator.from_files("fused", default_weights_dir() / WEIGHT_FILES["fused"], backend="onnx")
         runner = twin_runner(scene, traj, depth_path=path, seed=0, estimator=estimator, depth_size=depth_size,
                              depth_latency=None)
-        frame_cpu = []
-        run = follow_scripted_annotation(runner, label="bench",
-                                         on_result=lambda r: frame_cpu.append(sum(r.stage_ms.values())))
-        lat = runner.pipeline.latency_summary()
+        pipe = runner.pipeline
+        frame_cpu, display_ms, process_cpu = [], [], []
+        process = pipe.process
+
+        def timed_process(*args, **kwargs):  # the process's CPU time of one frame through the chain
+            c0 = time.process_time()
+            try:
+                return process(*args, **kwargs)
+            finally:
+                process_cpu.append(1e3 * (time.process_time() - c0))
+
+        pipe.process = timed_process
+
+        def on_result(r) -> None:
+            frame_cpu.append(sum(r.stage_ms.values()))
+            display_ms.append(sum(r.stage_ms.get(k, 0.0) for k in DISPLAY_STAGES))
+
+        run = follow_scripted_annotation(runner, label="bench", on_result=on_result)
+        lat = pipe.latency_summary()
     finally:
         scene.close()
     stages = {k: {"p50_ms": v["p50_ms"], "p95_ms": v["p95_ms"]} for k, v in lat.items()
@@ -74,6 +103,11 @@ def _one(run: str, size: tuple[int, int], frames: int, depth_size: tuple[int, in
         "frame_cpu_p50_ms": float(np.median(frame_cpu)),
         "frame_cpu_p95_ms": float(np.percentile(frame_cpu, 95)),
         "processing_fps": float(1000.0 / np.mean(frame_cpu)),
+        "display_ms_p50": float(np.median(display_ms)),
+        "display_ms_p95": float(np.percentile(display_ms, 95)),
+        "display_fps": float(1000.0 / np.mean(display_ms)),
+        "frame_process_cpu_p50_ms": float(np.median(process_cpu)),
+        "processing_fps_cpu": float(1000.0 / np.mean(process_cpu)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "n_frames": len(frame_cpu),
         "annotation_rpe_mm": run.rpe_mm,
@@ -87,6 +121,9 @@ def main() -> int:
     parser.add_argument("--size", default=None, help="overlay WIDTHxHEIGHT (default 512x512, 256x256 with --quick)")
     parser.add_argument("--depth-size", default=None, help="depth WIDTHxHEIGHT (default 256x256, 128x128 --quick)")
     parser.add_argument("--frames", type=int, default=None, help="frames per path (default 120, 30 with --quick)")
+    parser.add_argument("--baseline-src", type=Path, default=None,
+                        help="also run every path with DIR/src first on PYTHONPATH (interleaved), e.g. the tree "
+                             "before a change; writes both and new / baseline ratios")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     spec = args.size or ("256x256" if args.quick else "512x512")
@@ -99,19 +136,26 @@ def main() -> int:
         return 0
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
-    paths = {}
+    paths, base_paths = {}, {}
     for path in ("fused", "fused_onnx", "oracle"):
         cmd = [sys.executable, __file__, "--child", path, "--size", spec, "--depth-size", dspec,
                "--frames", str(frames)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode:
-            sys.stderr.write(proc.stderr)
-            return proc.returncode
-        paths[path] = json.loads(proc.stdout.strip().splitlines()[-1])
+        runs = [(paths, None)] if args.baseline_src is None else [(base_paths, args.baseline_src), (paths, None)]
+        for into, src in runs:
+            env = dict(os.environ)
+            if src is not None:
+                env["PYTHONPATH"] = os.pathsep.join([str(Path(src) / "src")] + (
+                    [env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if proc.returncode:
+                sys.stderr.write(proc.stderr)
+                return proc.returncode
+            into[path] = json.loads(proc.stdout.strip().splitlines()[-1])
     fused, onnx, oracle = paths["fused"], paths["fused_onnx"], paths["oracle"]
     result = {
         "paths": paths, "size": [w, h], "depth_size": [dw, dh], "frames": frames, "thesis_ms": THESIS_MS,
         "processing_fps_over_30": {p: r["processing_fps"] / 30.0 for p, r in paths.items()},
+        "display_fps_over_30": {p: r["display_fps"] / 30.0 for p, r in paths.items()},
         "onnx_over_torch": {
             "capture_to_depth": onnx["capture_to_depth_p50_ms"] / fused["capture_to_depth_p50_ms"],
             "depth_stage": onnx["stages"]["depth"]["p50_ms"] / fused["stages"]["depth"]["p50_ms"],
@@ -121,6 +165,13 @@ def main() -> int:
         "load_avg_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
         "seconds": round(time.perf_counter() - t0, 2),
     }
+    if base_paths:
+        result["baseline"] = {"src": str(args.baseline_src), "paths": base_paths}
+        result["new_over_baseline"] = {
+            p: {**{k: paths[p][k] / b[k] for k in ("processing_fps", "display_fps", "processing_fps_cpu")},
+                "stage_p50": {n: paths[p]["stages"][n]["p50_ms"] / b["stages"][n]["p50_ms"]
+                              for n in b["stages"] if n in paths[p]["stages"] and b["stages"][n]["p50_ms"]}}
+            for p, b in base_paths.items()}
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / "live.json"
     out.write_text(json.dumps(result, indent=2))
@@ -131,9 +182,28 @@ def main() -> int:
         cells = [f"{r['stages'][n]['p50_ms']:7.2f}/{r['stages'][n]['p95_ms']:<7.2f}" if n in r["stages"] else " " * 15
                  for r in (fused, onnx, oracle)]
         print(f"{n:20s} " + " ".join(f"{c:>16s}" for c in cells))
-    for k in ("capture_to_display_p50_ms", "capture_to_depth_p50_ms", "frame_cpu_p50_ms", "frame_cpu_p95_ms",
-              "processing_fps", "peak_rss_mb", "annotation_rpe_mm"):
-        print(f"{k:26s} " + " ".join(f"{r[k]:12.2f}" for r in (fused, onnx, oracle)))
+    keys = ("capture_to_display_p50_ms", "capture_to_depth_p50_ms", "frame_cpu_p50_ms", "frame_cpu_p95_ms",
+            "processing_fps", "display_ms_p50", "display_ms_p95", "display_fps", "frame_process_cpu_p50_ms",
+            "processing_fps_cpu", "peak_rss_mb", "annotation_rpe_mm")
+
+    def cell(r, k) -> str:
+        v = r.get(k)
+        return f"{v:12.2f}" if isinstance(v, (int, float)) else f"{str(v):>12s}"
+
+    for k in keys:
+        print(f"{k:26s} " + " ".join(cell(r, k) for r in (fused, onnx, oracle)))
+    if base_paths:
+        bf, bo, bq = base_paths["fused"], base_paths["fused_onnx"], base_paths["oracle"]
+        print(f"baseline ({args.baseline_src}), the same paths, interleaved:")
+        for n in names:
+            cells = [f"{r['stages'][n]['p50_ms']:7.2f}/{r['stages'][n]['p95_ms']:<7.2f}" if n in r["stages"]
+                     else " " * 15 for r in (bf, bo, bq)]
+            print(f"{n:20s} " + " ".join(f"{c:>16s}" for c in cells))
+        for k in keys:
+            print(f"{k:26s} " + " ".join(cell(r, k) for r in (bf, bo, bq)))
+        for p, ratio in result["new_over_baseline"].items():
+            print(f"new / baseline {p:10s}: processing_fps {ratio['processing_fps']:.2f}x, display_fps "
+                  f"{ratio['display_fps']:.2f}x, processing_fps_cpu {ratio['processing_fps_cpu']:.2f}x")
     ratio = result["onnx_over_torch"]
     print(f"ONNX Runtime / torch: depth stage {ratio['depth_stage']:.2f}x, capture-to-depth "
           f"{ratio['capture_to_depth']:.2f}x, peak RSS {ratio['peak_rss']:.2f}x; thesis 110 / 210 ms; "

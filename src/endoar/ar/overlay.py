@@ -11,8 +11,9 @@ scene's meshes and path are in the model frame, registered by `world_from_model`
 - Annotations: points / labels as discs whose radius is the projection of a sphere of
   `marker_radius_mm` (r_px = f R / distance, clipped to [2, 30] px): nearer is bigger; polylines as
   anti-aliased lines; hidden parts (behind the predicted depth) faint and thin.
-- Structures: silhouettes from the mesh (front faces projected and filled per triangle with
-  cv2.fillConvexPoly), drawn translucent and outlined (cv2.findContours) as an X-ray view: critical
+- Structures: silhouettes from the mesh (front faces projected and filled together in one vectorised
+  scanline pass, on the faces' bounding box only, at most `MASK_SIDE_PX` fine and scaled up), drawn
+  translucent and outlined (cv2.findContours) on that region as an X-ray view: critical
   structures lie behind the mucosa, so they are not depth-tested. The target is highlighted (thick
   outline, stronger fill, label with its distance; an arrow at the border when it is out of view).
 - Planned path: rings of `ring_radius_mm` perpendicular to the path every `ring_spacing_mm`,
@@ -303,7 +304,8 @@ def _to_camera(points: np.ndarray, camera_from_x: np.ndarray) -> np.ndarray:
 
 def _fixed(pix: np.ndarray) -> np.ndarray:
     """Fixed-point pixels for cv2's `shift`; NaN (not drawn by the callers) -> 0, far-off points clipped."""
-    return np.round(np.clip(np.nan_to_num(pix, nan=0.0), -1e6, 1e6) * _SCALE).astype(np.int32)
+    pix = np.asarray(pix, dtype=np.float64)
+    return np.round(np.clip(np.where(np.isnan(pix), 0.0, pix), -1e6, 1e6) * _SCALE).astype(np.int32)
 
 
 def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, distort: bool = False,
@@ -311,9 +313,10 @@ def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, 
     """Silhouette of a closed mesh in the image: (h, w) bool.
 
     Front faces (normal towards the camera) with all three vertices beyond `near_mm` are projected
-    and filled one by one (cv2.fillConvexPoly; cv2.fillPoly with many polygons would XOR overlaps).
-    OpenCV fills every pixel an edge touches (a half-pixel dilation), so the mask is drawn
-    `supersample` times finer and a pixel is set when at least half of it is covered.
+    and filled together (`_fill_triangles`: the union of the pixel centres inside any triangle, one
+    vectorised scanline pass; cv2.fillPoly with many polygons would XOR overlaps, and one
+    cv2.fillConvexPoly call per face costs ~2 us each). The mask is drawn `supersample` times finer
+    and a pixel is set when at least half of it is covered.
 
     Args:
         mesh_or_geometry: trimesh (outward normals), or (vertices (V, 3), faces (F, 3), face_normals (F, 3)).
@@ -321,50 +324,115 @@ def structure_mask(mesh_or_geometry, camera: CameraModel, camera_from_model, *, 
         camera_from_model: (4, 4), mm.
         distort: project with lens distortion.
         near_mm: faces closer than this are skipped.
-        supersample: integer oversampling factor (1: OpenCV's fill as it is).
+        supersample: integer oversampling factor (1: the pixel centres inside a face).
     """
     if isinstance(mesh_or_geometry, trimesh.Trimesh):
-        v, f, n = (np.asarray(mesh_or_geometry.vertices, dtype=np.float64), np.asarray(mesh_or_geometry.faces),
-                   np.asarray(mesh_or_geometry.face_normals, dtype=np.float64))
+        geo = (np.asarray(mesh_or_geometry.vertices, dtype=np.float64), np.asarray(mesh_or_geometry.faces),
+               np.asarray(mesh_or_geometry.face_normals, dtype=np.float64))
     else:
-        v, f, n = mesh_or_geometry
+        geo = mesh_or_geometry
+    w, h = camera.image_size
+    out = np.zeros((h, w), dtype=bool)
+    roi = _structure_mask_roi(geo, camera, camera_from_model, distort=distort, near_mm=near_mm,
+                              supersample=supersample)
+    if roi is not None:
+        m, x0, y0 = roi
+        out[y0:y0 + m.shape[0], x0:x0 + m.shape[1]] = m
+    return out
+
+
+def _structure_mask_roi(geo, camera: CameraModel, camera_from_model, *, distort: bool = False, near_mm: float = 0.5,
+                        supersample: int = 4) -> tuple[np.ndarray, int, int] | None:
+    """`structure_mask` on the bounding box of the visible faces: (mask (bh, bw) bool, x0, y0), or None when
+    nothing is seen (outside the box the mask is False)."""
+    v, f, n = geo
     cm = np.asarray(camera_from_model, dtype=np.float64)
     w, h = camera.image_size
     ss = max(1, int(supersample))
-    out = np.zeros((h, w), dtype=bool)
     vc = _to_camera(v, cm)
     nc = n @ cm[:3, :3].T
     tri_c = vc[f]  # (F, 3, 3)
-    front = np.einsum("fi,fi->f", nc, tri_c.mean(axis=1)) < 0
-    front &= np.all(tri_c[:, :, 2] > near_mm, axis=1)
+    # (column arithmetic rather than reductions over the short axes: those cost more than the sums here)
+    front = np.einsum("fi,fi->f", nc, (tri_c[:, 0] + tri_c[:, 1] + tri_c[:, 2]) / 3.0) < 0
+    front &= (tri_c[:, 0, 2] > near_mm) & (tri_c[:, 1, 2] > near_mm) & (tri_c[:, 2, 2] > near_mm)
     if not np.any(front):
-        return out
+        return None
     uv = camera.project(vc, distort=distort)
     tri_uv = uv[f[front]]  # (F', 3, 2)
-    tri_uv = tri_uv[np.all(np.isfinite(tri_uv), axis=(1, 2))]
-    lo, hi = tri_uv.min(axis=1), tri_uv.max(axis=1)
-    on = (hi[:, 0] >= -1) & (lo[:, 0] <= w) & (hi[:, 1] >= -1) & (lo[:, 1] <= h)
+    tri_uv = tri_uv[np.isfinite(tri_uv.reshape(-1, 6).sum(axis=1))]
+    tu, tv = tri_uv[..., 0], tri_uv[..., 1]
+    lo_u, hi_u = np.minimum(np.minimum(tu[:, 0], tu[:, 1]), tu[:, 2]), np.maximum(np.maximum(tu[:, 0], tu[:, 1]), tu[:, 2])
+    lo_v, hi_v = np.minimum(np.minimum(tv[:, 0], tv[:, 1]), tv[:, 2]), np.maximum(np.maximum(tv[:, 0], tv[:, 1]), tv[:, 2])
+    on = (hi_u >= -1) & (lo_u <= w) & (hi_v >= -1) & (lo_v <= h)
     tri_uv = tri_uv[on]
     if len(tri_uv) == 0:
-        return out
+        return None
     # work on the bounding box of the visible triangles only, ss times finer
-    x0 = int(max(0, np.floor(tri_uv[..., 0].min()) - 1))
-    y0 = int(max(0, np.floor(tri_uv[..., 1].min()) - 1))
-    x1 = int(min(w, np.ceil(tri_uv[..., 0].max()) + 2))
-    y1 = int(min(h, np.ceil(tri_uv[..., 1].max()) + 2))
+    x0 = int(max(0, np.floor(lo_u[on].min()) - 1))
+    y0 = int(max(0, np.floor(lo_v[on].min()) - 1))
+    x1 = int(min(w, np.ceil(hi_u[on].max()) + 2))
+    y1 = int(min(h, np.ceil(hi_v[on].max()) + 2))
     bw, bh = x1 - x0, y1 - y0
-    fine_mask = np.zeros((bh * ss, bw * ss), dtype=np.uint8)
+    if bw <= 0 or bh <= 0:
+        return None
     # the pixel centre (u, v) of the image is the centre of an ss x ss block of the fine grid
     local = np.clip(tri_uv - [x0, y0], -4 * max(w, h), 5 * max(w, h))
     fine = (local + 0.5) * ss - 0.5
-    for tri in _fixed(fine):
-        cv2.fillConvexPoly(fine_mask, tri, 255, lineType=cv2.LINE_8, shift=_SHIFT)
+    fine_mask = _fill_triangles((bh * ss, bw * ss), fine)
     if ss == 1:
-        out[y0:y1, x0:x1] = fine_mask > 0
-    else:
-        cover = cv2.resize(fine_mask, (bw, bh), interpolation=cv2.INTER_AREA)  # mean coverage, 0..255
-        out[y0:y1, x0:x1] = cover >= 128
-    return out
+        return fine_mask, x0, y0
+    cover = cv2.resize(fine_mask.view(np.uint8) * np.uint8(255), (bw, bh),
+                       interpolation=cv2.INTER_AREA)  # mean coverage, 0..255
+    return cover >= 128, x0, y0
+
+
+def _fill_triangles(shape: tuple[int, int], tri_xy: np.ndarray) -> np.ndarray:
+    """Union of filled triangles: (H, W) bool, True at the pixel centres (j, i) inside or on a triangle.
+
+    One scanline pass for all triangles: every (triangle, row) pair gives the span of pixel centres between
+    its edge crossings, spans are marked +1 / -1 in a difference image, and a cumulative sum along the rows
+    counts the spans covering each pixel (> 0: covered), so overlaps add up instead of cancelling.
+
+    Args:
+        shape: (H, W) of the mask, px.
+        tri_xy: (T, 3, 2) float vertices (x, y), px (pixel centres at integers).
+    """
+    hh, ww = int(shape[0]), int(shape[1])
+    tri = np.asarray(tri_xy, dtype=np.float64).reshape(-1, 3, 2)
+    if not len(tri) or hh <= 0 or ww <= 0:
+        return np.zeros((max(hh, 0), max(ww, 0)), dtype=bool)
+    x = [np.ascontiguousarray(tri[:, k, 0]) for k in range(3)]
+    y = [np.ascontiguousarray(tri[:, k, 1]) for k in range(3)]
+    r0 = np.maximum(np.ceil(np.minimum(np.minimum(y[0], y[1]), y[2])), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(np.maximum(np.maximum(y[0], y[1]), y[2])), hh - 1).astype(np.int64)
+    count = np.maximum(r1 - r0 + 1, 0)
+    total = int(count.sum())
+    if total == 0:
+        return np.zeros((hh, ww), dtype=bool)
+    t_of = np.repeat(np.arange(len(tri)), count)
+    row = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + np.repeat(r0, count)
+    yr = row.astype(np.float64)
+    xl = np.full(total, np.inf)
+    xr = np.full(total, -np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        ya, yb, xa = y[a], y[b], x[a]
+        lo, hi = np.minimum(ya, yb), np.maximum(ya, yb)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slope = np.where(hi > lo, (x[b] - xa) / np.where(hi > lo, yb - ya, 1.0), 0.0)
+        lo_p, hi_p = lo[t_of], hi[t_of]
+        # a horizontal edge's ends belong to the other two edges
+        crosses = (lo_p <= yr) & (yr <= hi_p) & (hi_p > lo_p)
+        xe = xa[t_of] + (yr - ya[t_of]) * slope[t_of]
+        xl = np.minimum(xl, np.where(crosses, xe, np.inf))
+        xr = np.maximum(xr, np.where(crosses, xe, -np.inf))
+    j0 = np.maximum(np.ceil(xl), 0)
+    j1 = np.minimum(np.floor(xr), ww - 1)
+    keep = np.flatnonzero(j0 <= j1)
+    start = row[keep] * (ww + 1) + j0[keep].astype(np.int64)
+    stop = row[keep] * (ww + 1) + j1[keep].astype(np.int64) + 1
+    n = hh * (ww + 1)
+    diff = np.bincount(start, minlength=n) - np.bincount(stop, minlength=n)
+    return np.cumsum(diff.reshape(hh, ww + 1)[:, :ww], axis=1) > 0
 
 
 def _blend(img: np.ndarray, mask: np.ndarray, colour, alpha: float) -> None:
@@ -382,8 +450,10 @@ def _blend(img: np.ndarray, mask: np.ndarray, colour, alpha: float) -> None:
     np.copyto(roi, blended, where=m[..., None])
 
 
-def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int) -> None:
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+def _outline(img: np.ndarray, mask: np.ndarray, colour, thickness: int, offset: tuple[int, int] = (0, 0)) -> None:
+    """Outline of `mask` (a region of `img` whose top-left pixel is `offset` (x, y)), anti-aliased."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
+                                   offset=(int(offset[0]), int(offset[1])))
     if contours:
         cv2.drawContours(img, contours, -1, tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
 
@@ -426,11 +496,38 @@ def _mask_camera(camera: CameraModel) -> CameraModel | None:
     return camera.scaled((max(1, int(round(w * s))), max(1, int(round(h * s)))))
 
 
+def _display_mask(geo, camera: CameraModel, small: CameraModel | None, camera_from_model, distort: bool):
+    """A structure's silhouette at the display size on its bounding region: (mask (mh, mw) bool, x0, y0) or None.
+
+    With a mask camera (`_mask_camera`) the silhouette is filled at MASK_SIDE_PX and scaled up (linear, half
+    coverage). At an integer scale only the filled region (and 2 px of its zero border) is scaled: the same
+    pixels as scaling the whole coarse mask (each output pixel reads the same input pixels); at another scale the
+    whole mask is.
+    """
+    if small is None:
+        return _structure_mask_roi(geo, camera, camera_from_model, distort=distort)
+    roi = _structure_mask_roi(geo, small, camera_from_model, distort=distort)
+    if roi is None:
+        return None
+    m, cx0, cy0 = roi
+    (w, h), (sw, sh) = camera.image_size, small.image_size
+    k = w // sw
+    if k * sw == w and k * sh == h:
+        px0, py0 = max(cx0 - 2, 0), max(cy0 - 2, 0)
+        px1, py1 = min(cx0 + m.shape[1] + 2, sw), min(cy0 + m.shape[0] + 2, sh)
+        crop = np.zeros((py1 - py0, px1 - px0), dtype=np.uint8)
+        crop[cy0 - py0:cy0 - py0 + m.shape[0], cx0 - px0:cx0 - px0 + m.shape[1]] = m.view(np.uint8) * np.uint8(255)
+        up = cv2.resize(crop, ((px1 - px0) * k, (py1 - py0) * k), interpolation=cv2.INTER_LINEAR) >= 128
+        return up, px0 * k, py0 * k
+    coarse = np.zeros((sh, sw), dtype=np.uint8)
+    coarse[cy0:cy0 + m.shape[0], cx0:cx0 + m.shape[1]] = m.view(np.uint8) * np.uint8(255)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR) >= 128, 0, 0
+
+
 def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers: OverlayLayers, distort: bool,
                      camera_centre_model: np.ndarray, ds: DisplayScale) -> None:
     thick = ds.stroke_px
     small = _mask_camera(camera)
-    w, h = camera.image_size
     for name, geo in scene._geometry.items():
         is_target = name == scene.target
         if is_target and not layers.target:
@@ -438,31 +535,31 @@ def _draw_structures(img, scene: OverlayScene, camera, camera_from_model, layers
         if not is_target and not layers.structures:
             continue
         colour = _colour(name, scene.colours)
-        if small is None:
-            mask = structure_mask(geo, camera, camera_from_model, distort=distort)
-        else:  # filled at MASK_SIDE_PX, scaled up (linear, half coverage) to the display
-            coarse = structure_mask(geo, small, camera_from_model, distort=distort).astype(np.uint8) * 255
-            mask = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR) >= 128
+        roi = _display_mask(geo, camera, small, camera_from_model, distort)
+        if roi is not None:
+            mask, x0, y0 = roi
+            region = img[y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]]  # a view: drawn in place
         if is_target:
-            if layers.fill_structures:
-                _blend(img, mask, colour, layers.target_alpha)
-            _outline(img, mask, colour, 2 * thick + 1)
             centre = geo[0].mean(axis=0)
             dist = float(np.linalg.norm(centre - camera_centre_model))
-            if np.any(mask):
+            if roi is not None and np.any(mask):
+                if layers.fill_structures:
+                    _blend(region, mask, colour, layers.target_alpha)
+                _outline(img, mask, colour, 2 * thick + 1, (x0, y0))
                 ys, xs = np.nonzero(mask)
                 if layers.labels:
                     text = f"TARGET {dist:.0f} mm"
                     tw = ds.text_width(text)
-                    x = min(max(xs.mean() - 0.5 * tw, ds.margin_px), img.shape[1] - tw - ds.margin_px)
-                    _text(img, text, (x, max(ds.text_height_px + ds.margin_px, ys.min() - ds.gap_px)), colour, ds)
+                    x = min(max(xs.mean() + x0 - 0.5 * tw, ds.margin_px), img.shape[1] - tw - ds.margin_px)
+                    _text(img, text, (x, max(ds.text_height_px + ds.margin_px, ys.min() + y0 - ds.gap_px)), colour,
+                          ds)
             else:
                 _target_arrow(img, camera, camera_from_model, centre, colour, dist, layers.labels, ds)
-        else:
+        elif roi is not None:
             if layers.fill_structures:
-                _blend(img, mask, colour, layers.structure_alpha)
+                _blend(region, mask, colour, layers.structure_alpha)
             if layers.outline_structures:
-                _outline(img, mask, colour, thick)
+                _outline(img, mask, colour, thick, (x0, y0))
 
 
 def _target_arrow(img, camera, camera_from_model, centre_model, colour, dist: float, label: bool,
@@ -499,28 +596,32 @@ def _draw_path(img, scene: OverlayScene, camera, camera_from_model, depth, disto
         return
     colour = _colour("path", scene.colours)
     f = 0.5 * (camera.fx + camera.fy)
-    for ring in rings:
-        pc = _to_camera(ring, camera_from_model)
-        if np.any(pc[:, 2] <= 0.5):
-            continue
-        pix = camera.project(pc, distort=distort)
-        vis = np.isfinite(pix).all(axis=1)
-        if depth is not None:
-            d = _sample_depth(depth, pix, camera.image_size)
-            vis &= ~(np.isfinite(d) & (pc[:, 2] > d + 0.5 + 0.05 * d))
-        if not np.any(vis):
-            continue
-        dist = float(np.linalg.norm(pc.mean(axis=0)))
-        thick = int(np.clip(round(f * 0.25 / max(dist, 1e-6)), 1, round(4 * ds.mark_scale)))
-        pts = _fixed(pix)
-        n = len(pts)
-        if np.all(vis):
+    # every ring's points at once (the same per-point arithmetic as one ring at a time), then drawn ring by ring
+    n_rings, n = rings.shape[:2]
+    pc_all = np.stack([_to_camera(ring, camera_from_model) for ring in rings])  # (R, P, 3)
+    front = np.flatnonzero(~np.any(pc_all[:, :, 2] <= 0.5, axis=1))
+    if not len(front):
+        return
+    pc_all = pc_all[front]
+    pix_all = camera.project(pc_all.reshape(-1, 3), distort=distort)
+    vis_all = np.isfinite(pix_all).all(axis=1)
+    if depth is not None:
+        d = _sample_depth(depth, pix_all, camera.image_size)
+        z = pc_all[:, :, 2].ravel()
+        vis_all &= ~(np.isfinite(d) & (z > d + 0.5 + 0.05 * d))
+    vis_all = vis_all.reshape(len(front), n)
+    pts_all = _fixed(pix_all).reshape(len(front), n, 2)
+    dists = np.linalg.norm(pc_all.mean(axis=1), axis=1)
+    for r in np.flatnonzero(vis_all.any(axis=1)):
+        vis, pts = vis_all[r], pts_all[r]
+        thick = int(np.clip(round(f * 0.25 / max(float(dists[r]), 1e-6)), 1, round(4 * ds.mark_scale)))
+        if vis.all():
             cv2.polylines(img, [pts], True, colour, thick, cv2.LINE_AA, shift=_SHIFT)
         else:
-            for i in range(n):
+            for i in np.flatnonzero(vis & np.roll(vis, -1)):
                 j = (i + 1) % n
-                if vis[i] and vis[j]:
-                    cv2.line(img, tuple(pts[i]), tuple(pts[j]), colour, thick, cv2.LINE_AA, shift=_SHIFT)
+                cv2.line(img, (int(pts[i, 0]), int(pts[i, 1])), (int(pts[j, 0]), int(pts[j, 1])), colour, thick,
+                         cv2.LINE_AA, shift=_SHIFT)
 
 
 def _marker_radius(f: float, radius_mm: float, distance_mm: float, mark_scale: float = 1.0) -> float:

@@ -9,12 +9,14 @@ factor"). Both are solved here with the known camera motion from the EM tracker
 * `warp_depth(depth_src, camera, dst_from_src)`: forward warp of a z-depth map into another view of
   the same camera: back-project every pixel (`CameraModel.pixel_rays`, lens distortion removed),
   transform, project (with distortion); z-buffer splat onto the 4 pixels around each projection
-  (the nearest surface wins, which also closes the holes of a forward motion up to 2x zoom); then
+  (one scatter-min, `np.minimum.at`: the nearest surface wins, which also closes the holes of a forward
+  motion up to 2x zoom); then
   `refine` fixed-point steps make the value exact at each pixel centre for smooth surfaces: the
   destination ray at the current depth is carried back into the source view, the source point map is
   sampled there (bilinear) and carried forward again; a step that changes the depth by more than 25 %
   (a depth edge) is not taken, and a pixel whose carried-back ray finds no source data (beyond the
-  source image, next to invalid pixels) is dropped.
+  source image, next to invalid pixels) is dropped. `DepthWarper` keeps a source's point map between
+  warps into many views (the live chain: one depth estimate, every frame until the next).
 * `estimate_scale_from_motion(depth_prev, depth_curr, camera, prev_from_curr)`: predictions are right
   up to one unknown factor s (true = s * pred). With the metric motion (R, t) known, s is the value
   for which the current prediction, scaled by s, back-projected and moved into the previous view,
@@ -57,6 +59,8 @@ from endoar.geometry.transforms import check_transform, invert_transform
 
 __all__ = [
     "warp_depth",
+    "warp_depth_between",
+    "DepthWarper",
     "ScaleEstimate",
     "estimate_scale_from_motion",
     "estimate_scale_from_sequence",
@@ -111,51 +115,132 @@ def _apply(b_from_a: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.einsum("ij,nj->ni", b_from_a[:3, :3], pts) + b_from_a[:3, 3]
 
 
-def _warp(depth_src, camera, dst_from_src, rays, refine: int) -> tuple[np.ndarray, np.ndarray]:
-    """Core of `warp_depth`; returns (depth_dst (H, W) float64 NaN where none, source flat index or -1)."""
+def _transform_cols(b_from_a: np.ndarray, x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """b_from_a applied to points given as coordinate columns (contiguous 1-D arrays: no strided (N, 3) work)."""
+    r, t = b_from_a[:3, :3], b_from_a[:3, 3]
+    return tuple(r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + t[i] for i in range(3))
+
+
+def _project_cols(camera: CameraModel, x, y, z) -> tuple[np.ndarray, np.ndarray]:
+    """`camera.project` (with distortion) of points given as columns: (u, v), px; NaN where z <= 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_z = np.where(z > 0, 1.0 / np.where(z > 0, z, 1.0), np.nan)
+    xn, yn = x * inv_z, y * inv_z
+    if camera.has_distortion:
+        xn, yn = camera._distort_xy(xn, yn)
+    return camera.fx * xn + camera.cx, camera.fy * yn + camera.cy
+
+
+class _Source:
+    """A source depth map prepared once for any number of warps out of it (`DepthWarper` keeps one).
+
+    Attributes:
+        depth: the (H, W) map it was made from (the cache key, by identity; never mutated).
+        idx: (N,) int64 flat indices of its valid pixels, ascending.
+        x, y, z: (N,) float64 their points, mm, source camera frame (columns).
+        maps: (3, H * W) float64 the point map, 0 where invalid (the refinement samples it).
+        valid: (H * W,) float64 1 where valid, else 0.
+    """
+
+    __slots__ = ("depth", "idx", "x", "y", "z", "maps", "valid")
+
+    def __init__(self, depth_src: np.ndarray, rays: np.ndarray) -> None:
+        self.depth = depth_src
+        d = np.asarray(depth_src, dtype=np.float64).ravel()
+        rx, ry = rays[..., 0].ravel(), rays[..., 1].ravel()
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(d) & (d > 0) & np.isfinite(rx)
+        dz = np.where(valid, d, 0.0)
+        self.maps = np.stack([np.where(valid, rx, 0.0) * dz, np.where(valid, ry, 0.0) * dz, dz])
+        self.valid = valid.astype(np.float64)
+        self.idx = np.flatnonzero(valid)
+        self.x, self.y, self.z = (np.ascontiguousarray(m[self.idx]) for m in self.maps)
+
+
+def _bilinear(packed: np.ndarray, u: np.ndarray, v: np.ndarray, h: int, w: int) -> np.ndarray:
+    """NaN-aware bilinear samples of a flat (H * W,) map at pixels (u, v), as `_sample` does.
+
+    `packed` is (H * W,) complex128: the map (0 where invalid) + 1j * its validity (0 / 1), so one gather
+    reads both and a real weight scales both parts exactly as two real arrays would. Inside
+    [-0.5, size - 0.5] the coordinates are clamped to the pixel centres (the border value in the outer half
+    pixel); beyond, NaN; a sample whose valid neighbours carry less than half the weight is NaN.
+    """
+    with np.errstate(invalid="ignore"):
+        inside = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    uc = np.where(inside, np.clip(u, 0, w - 1), 0.0)
+    vc = np.where(inside, np.clip(v, 0, h - 1), 0.0)
+    j0, i0 = np.floor(uc), np.floor(vc)
+    fu, fv = uc - j0, vc - i0
+    j0, i0 = j0.astype(np.intp), i0.astype(np.intp)
+    l00 = i0 * w + j0
+    l01 = l00 + (j0 < w - 1)
+    l10 = l00 + np.where(i0 < h - 1, w, 0)
+    l11 = l10 + (j0 < w - 1)
+    gu = 1.0 - fu
+    w00, w01, w10, w11 = (1.0 - fv) * gu, (1.0 - fv) * fu, fv * gu, fv * fu
+    acc = w00 * packed[l00] + w01 * packed[l01] + w10 * packed[l10] + w11 * packed[l11]
+    vsum, wsum = acc.real, acc.imag
+    ok = inside & (wsum >= 0.5)
+    return np.where(ok, vsum / np.where(ok, wsum, 1.0), np.nan)
+
+
+def _warp_prepared(src: _Source, camera: CameraModel, dst_from_src, rays: np.ndarray, refine: int,
+                   with_source: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Core of `warp_depth` (module doc) on a prepared source; `rays` (H, W, 3) of `camera.pixel_rays()`.
+
+    The z-buffer is one scatter-min of the splatted depths (`np.minimum.at`): the nearest surface wins, as
+    a splat in ascending depth order does; a destination pixel's source is the lowest flat index among the
+    source pixels whose splat won there (the first of them in that order).
+
+    Returns:
+        (depth_dst (H, W) float64, NaN where none; source flat index (H, W) int64 or -1, None without
+        `with_source`).
+    """
     h, w = camera.height, camera.width
-    pts_src, valid = _point_map(depth_src, rays)
-    idx = np.flatnonzero(valid)
-    out = np.full(h * w, np.nan)
-    source = np.full(h * w, -1, dtype=np.int64)
-    if idx.size == 0:
-        return out.reshape(h, w), source.reshape(h, w)
-    p_dst = _apply(dst_from_src, pts_src.reshape(-1, 3)[idx])
-    z = p_dst[:, 2]
-    uv = camera.project(p_dst)
-    ok = np.isfinite(uv).all(axis=1) & (z > 0)
-    idx, z, uv = idx[ok], z[ok], uv[ok]
-    order = np.argsort(z, kind="stable")
-    idx, z, uv = idx[order], z[order], uv[order]
-    uv = np.clip(uv, -2.0, max(w, h) + 2.0)  # far outside stays outside, and fits int64
-    u0, v0 = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-    cand_lin, cand_k = [], []
-    for du in (0, 1):
-        for dv in (0, 1):
-            uu, vv = u0 + du, v0 + dv
-            inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-            cand_lin.append(np.where(inside, vv * w + uu, -1))
-            cand_k.append(np.arange(z.size))
-    # z-buffer: points are in ascending z, so the smallest rank splatted onto a pixel is its nearest point.
-    lin = np.stack(cand_lin, axis=1).ravel()
-    k = np.stack(cand_k, axis=1).ravel()
-    keep = lin >= 0
-    lin, k = lin[keep], k[keep]
-    rank = np.full(h * w, z.size, dtype=np.int64)
-    np.minimum.at(rank, lin, k)
-    pix = np.flatnonzero(rank < z.size)
-    out[pix] = z[rank[pix]]
-    source[pix] = idx[rank[pix]]
-    depth_dst = out.reshape(h, w)
+    n_pix = h * w
+    out = np.full(n_pix, np.nan)
+    source = np.full(n_pix, -1, dtype=np.int64) if with_source else None
+    if src.idx.size == 0:
+        return out.reshape(h, w), None if source is None else source.reshape(h, w)
+    t = np.asarray(dst_from_src, dtype=np.float64)
+    xd, yd, zd = _transform_cols(t, src.x, src.y, src.z)
+    u, v = _project_cols(camera, xd, yd, zd)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(u) & np.isfinite(v) & (zd > 0)
+    # far outside stays outside, and fits int64; points not projected go to a spare bin (index n_pix)
+    bound = max(w, h) + 2.0
+    u0 = np.floor(np.clip(np.where(ok, u, -2.0), -2.0, bound)).astype(np.int64)
+    v0 = np.floor(np.clip(np.where(ok, v, -2.0), -2.0, bound)).astype(np.int64)
+    zc = np.where(ok, zd, np.inf)
+    base = v0 * w + u0
+    in_u = ((u0 >= 0) & (u0 < w), (u0 >= -1) & (u0 < w - 1))  # u0 + du inside, du = 0, 1
+    in_v = ((v0 >= 0) & (v0 < h), (v0 >= -1) & (v0 < h - 1))
+    lin = np.concatenate([np.where(in_u[du] & in_v[dv], base + (du + dv * w), n_pix)
+                          for du in (0, 1) for dv in (0, 1)])
+    zc4 = np.tile(zc, 4)
+    zbuf = np.full(n_pix + 1, np.inf)
+    np.minimum.at(zbuf, lin, zc4)
+    zbuf = zbuf[:n_pix]
+    hit = np.flatnonzero(zbuf < np.inf)
+    out[hit] = zbuf[hit]
+    if with_source:
+        win = np.flatnonzero((lin < n_pix) & (zc4 == np.append(zbuf, np.inf)[lin]))
+        first = np.full(n_pix + 1, np.iinfo(np.int64).max, dtype=np.int64)
+        np.minimum.at(first, lin[win], src.idx[win % src.idx.size])
+        source[hit] = first[hit]
     if refine > 0:
-        src_from_dst = invert_transform(dst_from_src)
-        todo = np.flatnonzero(np.isfinite(out))
-        rays_flat = rays.reshape(-1, 3)
-        zk = out[todo]
+        src_from_dst = invert_transform(t)
+        zk = out[hit]
+        rx, ry = rays[..., 0].ravel()[hit], rays[..., 1].ravel()[hit]
+        r2, t2 = t[2, :3], float(t[2, 3])
+        # z in the destination of the sampled source point = sample of the map r2 . P + t2 (linear in P)
+        packed = np.empty(n_pix, dtype=np.complex128)
+        packed.real = r2[0] * src.maps[0] + r2[1] * src.maps[1] + r2[2] * src.maps[2]
+        packed.imag = src.valid
         for it in range(refine):
-            x_src = _apply(src_from_dst, rays_flat[todo] * zk[:, None])
-            sampled = _sample(pts_src, camera.project(x_src))
-            z_new = _apply(dst_from_src, sampled)[:, 2]
+            xs, ys, zs = _transform_cols(src_from_dst, rx * zk, ry * zk, zk)
+            us, vs = _project_cols(camera, xs, ys, zs)
+            z_new = _bilinear(packed, us, vs, h, w) + t2
             if it == 0:
                 # No source data around the carried-back ray (beyond the source image or next to
                 # invalid pixels): the splat came from a neighbour and cannot be verified; drop it.
@@ -163,10 +248,15 @@ def _warp(depth_src, camera, dst_from_src, rays, refine: int) -> tuple[np.ndarra
             with np.errstate(invalid="ignore"):
                 step_ok = np.isfinite(z_new) & (np.abs(z_new - zk) <= _REFINE_MAX_STEP * zk)
             zk = np.where(step_ok, z_new, zk)
-        out[todo] = zk
-        source.ravel()[todo[~np.isfinite(zk)]] = -1
-        depth_dst = out.reshape(h, w)
-    return depth_dst, source.reshape(h, w)
+        out[hit] = zk
+        if with_source:
+            source[hit[~np.isfinite(zk)]] = -1
+    return out.reshape(h, w), None if source is None else source.reshape(h, w)
+
+
+def _warp(depth_src, camera, dst_from_src, rays, refine: int) -> tuple[np.ndarray, np.ndarray]:
+    """`warp_depth`'s core; returns (depth_dst (H, W) float64 NaN where none, source flat index or -1)."""
+    return _warp_prepared(_Source(depth_src, rays), camera, dst_from_src, rays, refine, with_source=True)
 
 
 def warp_depth(depth_src_mm, camera: CameraModel, dst_from_src, refine: int = 2) -> np.ndarray:
@@ -186,7 +276,8 @@ def warp_depth(depth_src_mm, camera: CameraModel, dst_from_src, refine: int = 2)
     """
     d = _check_depth(depth_src_mm, camera, "depth_src_mm")
     t = check_transform(dst_from_src, name="dst_from_src")
-    out, _ = _warp(d, camera, t, camera.pixel_rays(), int(refine))
+    rays = camera.pixel_rays()
+    out, _ = _warp_prepared(_Source(d, rays), camera, t, rays, int(refine))
     return out.astype(np.float32)
 
 
@@ -205,6 +296,44 @@ def warp_depth_between(depth_src_mm, camera: CameraModel, world_from_src, world_
     dst_from_src = invert_transform(check_transform(world_from_dst, name="world_from_dst")) @ check_transform(
         world_from_src, name="world_from_src")
     return warp_depth(depth_src_mm, camera, dst_from_src, refine=refine)
+
+
+class DepthWarper:
+    """`warp_depth_between` for one camera, for a source map that changes less often than the views it goes to.
+
+    The live chain warps one depth estimate into every displayed frame until the next estimate arrives, so
+    the source's point map is made once per source map (recognised by identity: do not modify a map after
+    handing it over) and the rays once; the last result is handed out again (a copy) while the source and
+    `dst_from_src` are unchanged (a still scope). Results equal `warp_depth_between`'s.
+
+    Args:
+        camera: the camera of both views (the depth camera).
+        refine: refinement steps (`warp_depth`).
+    """
+
+    def __init__(self, camera: CameraModel, refine: int = 2) -> None:
+        if not isinstance(camera, CameraModel):
+            raise ValueError(f"camera: expected a CameraModel, got {type(camera).__name__}")
+        self.camera = camera
+        self.refine = int(refine)
+        self._rays = camera.pixel_rays()
+        self._src: _Source | None = None
+        self._last: tuple | None = None  # (source map, dst_from_src, refine, result)
+
+    def __call__(self, depth_src_mm, world_from_src, world_from_dst) -> np.ndarray:
+        """(H, W) float32 z-depth of `depth_src_mm` (source view, mm) in the destination view, mm; NaN where
+        nothing maps. Poses: (4, 4) world_from_camera of the two views, mm."""
+        dst_from_src = invert_transform(check_transform(world_from_dst, name="world_from_dst")) @ check_transform(
+            world_from_src, name="world_from_src")
+        if self._src is None or self._src.depth is not depth_src_mm:
+            _check_depth(depth_src_mm, self.camera, "depth_src_mm")
+            self._src, self._last = _Source(depth_src_mm, self._rays), None
+        last = self._last
+        if last is not None and last[2] == self.refine and np.array_equal(last[1], dst_from_src):
+            return last[3].copy()
+        out = _warp_prepared(self._src, self.camera, dst_from_src, self._rays, self.refine)[0].astype(np.float32)
+        self._last = (self._src.depth, dst_from_src, self.refine, out)
+        return out.copy()
 
 
 # -- scale from motion -------------------------------------------------------------------------------------
@@ -423,8 +552,9 @@ class TemporalDepthFilter:
         camera: the camera of the depth maps.
         alpha: weight of the new frame at steady state, in (0, 1] (1: no filtering).
         max_rel_diff: largest |d_new - d_warp| / d_warp still fused; beyond, the new value is taken.
-        refine: refinement steps of the warp (`warp_depth`; 1 here for speed: ~55 ms of CPU time per
-            256 x 256 frame on this project's AMD EPYC core, ~4x less at 128 x 128).
+        refine: refinement steps of the warp (`warp_depth`; 1 here for speed). One filter step at 256 x 256
+            took ~12 ms of CPU time on this project's shared 2-core machine (36 ms before the warp was
+            vectorised; `bench/bench_live.py`).
 
     Call `filter(depth_mm, world_from_camera) -> depth_mm` once per frame, in time order; `reset()`
     forgets the past (e.g. after a tracking loss). `state` exposes (depth, weight, world_from_camera).

@@ -33,6 +33,7 @@ import numpy as np
 
 from endoar.ar.annotations import AnnotationStore, project_annotations
 from endoar.ar.overlay import EXACT_DEPTH_OCCLUSION, HudInfo, OverlayLayers, OverlayScene, render_overlay
+from endoar.depth.temporal import DepthWarper, TemporalDepthFilter
 from endoar.errors import ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.pipeline.clock import LatencyModel, is_simulated
@@ -284,8 +285,6 @@ class DepthStage:
         self.latency = latency
         self.filter = None
         if temporal_filter:
-            from endoar.depth.temporal import TemporalDepthFilter
-
             self.filter = TemporalDepthFilter(self.camera)
         self.clock = clock or now_ns
         self._latest: DepthEstimate | None = None
@@ -430,6 +429,10 @@ class DepthStage:
 class WarpStage:
     """The latest depth warped into the current frame (`warp_depth_between`); unaligned without two OK poses.
 
+    One estimate is warped into every frame until the next one arrives: a `DepthWarper` prepares its point
+    map once per estimate (the same values as `warp_depth_between`, tested), and hands the previous result
+    out again while neither the estimate nor the relative pose changed.
+
     Args:
         camera: the depth camera (at the depth size).
         enabled: warp (else a depth is used only on its own frame).
@@ -441,7 +444,15 @@ class WarpStage:
     def __init__(self, camera: CameraModel, enabled: bool = True, refine: int = 1) -> None:
         self.camera = camera
         self.enabled = bool(enabled)
-        self.refine = int(refine)
+        self._warper = DepthWarper(camera, refine)
+
+    @property
+    def refine(self) -> int:
+        return self._warper.refine
+
+    @refine.setter
+    def refine(self, value: int) -> None:
+        self._warper.refine = int(value)
 
     def __call__(self, est: DepthEstimate | None, pose: SyncedPose, t_ns: int) -> tuple[np.ndarray | None, bool]:
         if est is None:
@@ -449,10 +460,7 @@ class WarpStage:
         if est.t_ns == t_ns:
             return est.depth_mm, True
         if self.enabled and pose.ok and est.world_from_camera is not None:
-            from endoar.depth.temporal import warp_depth_between
-
-            return warp_depth_between(est.depth_mm, self.camera, est.world_from_camera, pose.world_from_tool,
-                                      refine=self.refine), True
+            return self._warper(est.depth_mm, est.world_from_camera, pose.world_from_tool), True
         return est.depth_mm, False
 
 
