@@ -75,7 +75,8 @@ def dataset(
 ) -> None:
     """Render a seeded synthetic dataset (format: docs/dataset_format.md).
 
-    JSON keys: frames, frames_per_s (whole run, set-up included), out, seconds, backend.
+    JSON keys: frames, frames_per_s (whole run, set-up included), out, seconds, backend, setup_s, render_s,
+    steady_frames_per_s (frames / s after set-up), workers.
     """
     w, h = parse_size(size)
     from endoar.twin.dataset import write_dataset
