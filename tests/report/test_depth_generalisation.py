@@ -23,3 +23,4 @@ def test_report_scores_unseen_anatomy_and_real_frames_like_depth_eval(tmp_path, 
     assert got["depth_real_fused_delta1"] == pytest.approx(pinned["fused"]["delta1"], abs=5e-3)
     if (tmp_path / "depth_iladder" / "index.json").is_file():  # the CT airway's data is present
         assert 0.0 < got["depth_iladder_fused_ssim"] <= 1.0 and got["depth_iladder_fused_fov_ssim"] is not None
+        assert 0.0 < got["depth_iladder_fused_enclosed_ssim"] <= 1.0  # 2 of the 12 views are enclosed

@@ -27,6 +27,7 @@ logger = logging.getLogger(__name__)
 N_FRAMES = 24
 N_SHOWN = 4
 N_ILADDER = 12
+ENCLOSED = 0.5  # `depth eval --min-valid`: views with ground truth on at least half of the pixels
 SIZE = (128, 128)
 PATH_LABELS = {"thesis": "thesis (CycleGAN -> depth net)", "fused": "fused (one net, endoscopic input)",
                "raw": "raw (depth net on endoscopic frames)"}
@@ -126,6 +127,7 @@ def _generalisation(sec, out_dir, estimators: dict) -> dict:
     real sinus frames against their sparse SfM depth (measured), each path and the brightness heuristic scored."""
     from endoar.depth.data import default_real_dir
     from endoar.depth.evaluate import EvalFrames, evaluate
+    from endoar.errors import DataError
     from endoar.depth.sfm_depth import write_sfm_eval_set
     from endoar.twin.dataset import write_dataset
 
@@ -148,21 +150,30 @@ def _generalisation(sec, out_dir, estimators: dict) -> dict:
             if path == "thesis":
                 styled = [x.styled_rgb for x in raw]
             m, fov = r.metrics, r.metrics.get("fov", {})
+            try:  # the enclosed views only (an open CT surface: most views look through missing walls)
+                enc = evaluate(il_dir, estimator=est, run_size=info["train_size"], min_valid_fraction=ENCLOSED).metrics
+            except DataError:
+                enc = {"ssim": None, "ssim_std": None, "nrmse": None, "nrmse_std": None, "n_frames": 0}
             rows.append([PATH_LABELS[path], _fmt_pm(m["ssim"], m["ssim_std"]), _fmt_pm(m["nrmse"], m["nrmse_std"]),
                          _fmt_pm(fov.get("ssim"), fov.get("ssim_std")), _fmt_pm(fov.get("nrmse"), fov.get("nrmse_std")),
-                         r.median["abs_rel"], r.median["scale_mean"]])
+                         r.median["abs_rel"], r.median["scale_mean"],
+                         f"{_fmt_pm(enc['ssim'], enc['ssim_std'])} / {_fmt_pm(enc['nrmse'], enc['nrmse_std'])} "
+                         f"({enc['n_frames']} views)"])
+            summary[f"depth_iladder_{path}_enclosed_ssim"] = enc["ssim"]
             summary.update({f"depth_iladder_{path}_ssim": m["ssim"], f"depth_iladder_{path}_nrmse": m["nrmse"],
                             f"depth_iladder_{path}_fov_ssim": fov.get("ssim"),
                             f"depth_iladder_{path}_abs_rel_median": r.median["abs_rel"]})
         sec.figure(_depth_figure(list(rgbs), styled, list(gts), preds, list(masks), shown), "depth_iladder.png",
                    caption="Unseen anatomy (modelled): the iLADDER CT airway, never trained on, rendered by the twin "
                            f"({N_ILADDER} views along its centreline). Rows as above.")
-        rows.append(["thesis, Table 4.1 (real phantom video)", "0.8310", "0.3224", "-", "-", "-", "-"])
+        rows.append(["thesis, Table 4.1 (real phantom video)", "0.8310", "0.3224", "-", "-", "-", "-", "-"])
         sec.grid(["path", "SSIM (pixels with ground truth)", "NRMSE", "SSIM (whole field of view)", "NRMSE (whole field of view)",
-                  "abs-rel (median-scaled)", "median scale"], rows)
+                  "abs-rel (median-scaled)", "median scale", f"SSIM / NRMSE, enclosed views (>= {ENCLOSED:.0%} ground truth)"], rows)
         sec.text("Out of distribution (unseen anatomy). SSIM / NRMSE on the metric prediction: on pixels with ground truth "
                  "within 25 mm, and over the whole field stop (no ground truth = far, both clamped to 0.01-25 mm). A median "
-                 "scale far from 1 means the metric scale did not carry over; the EM-motion scale estimate is the remedy live.")
+                 "scale far from 1 means the metric scale did not carry over; the EM-motion scale estimate is the remedy live. "
+                 "The iLADDER surface is open (its respiratory region is missing), so most views along its centreline look "
+                 "through the missing walls into the void; the last column scores only the enclosed views.")
     real_root = default_real_dir()
     segment = None if real_root is None else real_root / "bag_1" / "_start_004259_end_004629_stride_25_segment_13"
     if segment is None or not segment.is_dir():
