@@ -79,3 +79,16 @@ def test_feature_ar_live_on_the_estimated_calibration(capsys):
     assert data["calibration"] == {"handeye": "true", "registration": "true", "camera": "true"}
     assert main([*args, "--calibration", "guessed"]) == 2
     assert "--calibration" in capsys.readouterr()[1]
+
+
+def test_feature_ar_live_metric_scale_motion(capsys):
+    args = ["ar", "live", "--path", "oracle", "--duration", "1.0", "--rate", "10", "--size", "64x64", "--json"]
+    assert main([*args, "--metric-scale", "motion"]) == 0
+    data = json.loads(capsys.readouterr()[0])
+    assert data["metric_scale"] == "motion" and data["depth_scale"]["mode"] == "motion"
+    assert {"scale", "determined", "estimate", "spread", "n_total"} <= data["depth_scale"].keys()
+    assert main([*args]) == 0
+    data = json.loads(capsys.readouterr()[0])
+    assert data["metric_scale"] == "none" and data["depth_scale"] is None
+    assert main([*args, "--metric-scale", "magic"]) == 2
+    assert main(["ar", "stability", "--metric-scale", "magic", "--json"]) == 2

@@ -205,3 +205,29 @@ def test_feature_follow_scripted_annotation_on_a_twin_runner(scene):
     assert len(run.errors_mm) >= 10 and run.rpe_mm < 1.0 and run.n_not_ok <= 3
     none = follow_scripted_annotation(twin_runner(scene, traj, depth_path="oracle", draw_structures=False), label=None)
     assert none.annotation is None and none.rpe_mm is None
+
+
+def test_feature_stability_metric_scale_motion(scene):
+    """--metric-scale motion on the oracle (already metric: the scale must come out ~1 and not hurt); the keys."""
+    from endoar.cli.common import to_jsonable
+
+    res = evaluate_stability(scene, path="oracle", trials=1, trial_s=4.0, calibration="true", ablation=False,
+                             tracker_options=QUIET, metric_scale="motion")
+    s = res.summary()
+    assert s["metric_scale"] == "motion" and res.settings["metric_scale"] == "motion"
+    for k in ("depth_scale_mean", "depth_scale_final", "n_scale_estimates", "unscaled_depth_mae_mm",
+              "scaled_depth_mae_mm", "scale_determined_after_s", "depth_scale_ideal", "click_t_s"):
+        assert k in s
+    assert s["n_scale_estimates"] >= 3 and s["depth_scale_final"] == pytest.approx(1.0, abs=0.05)
+    assert s["depth_mae_mm"] < 0.8 and set(KEYS) <= set(s)
+    d = res.to_dict()
+    assert d["trials"][0]["metric_scale"] == "motion" and d["describe"]["metric_scale"] == "motion"
+    json.dumps(to_jsonable(d))
+    with pytest.raises(ValueError, match="metric_scale"):
+        evaluate_stability(scene, path="oracle", trials=1, trial_s=1.0, calibration="true", metric_scale="magic")
+
+
+def test_feature_stability_default_has_no_scale_keys(quiet_trials):
+    t = next(iter(quiet_trials.values()))
+    d = t.to_dict()
+    assert d["metric_scale"] == "none" and "depth_scale_final" not in d

@@ -21,6 +21,15 @@ class Scene(str, Enum):
     nasal = "nasal"
 
 
+class MetricScaleOpt(str, Enum):
+    none = "none"
+    motion = "motion"
+
+
+METRIC_SCALE_HELP = ("Metric depth scale: none (the network's depth as it is) or motion (made metric with the "
+                     "EM-tracked motion between depth inferences; unscaled until the scale is determined).")
+
+
 class DepthPathOpt(str, Enum):
     thesis = "thesis"
     fused = "fused"
@@ -56,6 +65,7 @@ def stability(
     sway_mm: float = typer.Option(1.5, "--sway", min=0.0, max=5.0, help="Lateral sway across the path, mm per axis (0: along the view only)."),
     calibration: str = typer.Option("estimated", "--calibration", help="estimated (the calibration workflow: camera, hand-eye, registration, latency) or true (the twin's truth, labelled)."),
     no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the replayed compensations (true, naive, none)."),
+    metric_scale: MetricScaleOpt = typer.Option(MetricScaleOpt.none, "--metric-scale", help=METRIC_SCALE_HELP),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the plots (PNG) and stability.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
@@ -71,7 +81,12 @@ def stability(
     annotation_error_3d_mm (3-D distance annotation - sphere), capture_to_depth_ms, capture_to_display_ms (p50,
     modelled); plus raw_* (per-frame depth, as depth_*), true_* / naive_* / uncompensated_* (the other latency
     compensations), latency_compensation, calibration, trial_s, latency_labels (measured / modelled / estimated),
-    compensation_labels, thesis (reference values), trials (per trial), latency_budget (per stage), plots.
+    compensation_labels, thesis (reference values), trials (per trial), latency_budget (per stage), plots;
+    metric_scale ("none" | "motion"), and with motion: unscaled_depth_mae_mm (the network's own depth),
+    scaled_depth_mae_mm (inferences once the scale was determined), depth_scale_mean, depth_scale_final,
+    depth_scale_spread, n_scale_estimates, scale_determined_after_s, n_clicks_scaled (the click is on the same
+    frame as with none; scaled if the scale was determined by then),
+    depth_scale_ideal (scoring only: true / predicted depth at the sphere).
     """
     import json
 
@@ -82,7 +97,8 @@ def stability(
         raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
     result = evaluate_stability(path=path.value, trials=trials, seed=seed, image_size=image_size,
                                 ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles, trial_s=trial_s,
-                                rate_hz=rate_hz, sway_mm=sway_mm, calibration=calibration)
+                                rate_hz=rate_hz, sway_mm=sway_mm, calibration=calibration,
+                                metric_scale=metric_scale.value)
     data = result.to_dict()
     if out is not None:
         import matplotlib.pyplot as plt
@@ -104,7 +120,8 @@ def stability(
                 "latency_discrepancy_ms", "true_latency_discrepancy_ms", "naive_latency_discrepancy_ms",
                 "uncompensated_latency_discrepancy_ms", "annotation_drift_mm", "annotation_rpe_mm",
                 "annotation_error_3d_mm", "capture_to_depth_ms", "capture_to_display_ms", "latency_compensation",
-                "calibration", "trial_s", "seconds")
+                "calibration", "trial_s", "seconds", "metric_scale", "unscaled_depth_mae_mm", "depth_scale_mean",
+                "depth_scale_final", "n_scale_estimates")
         emit({k: data.get(k) for k in keys}, False, title=f"ar stability ({path.value}, {trials} trials)")
 
 
@@ -136,6 +153,7 @@ def live(
                                     help="true (the twin's own hand-eye, registration, camera and latency; "
                                          "labelled) or estimated (the twin calibration workflow first, as `ar "
                                          "stability` and `serve`: ~10 s more)."),
+    metric_scale: MetricScaleOpt = typer.Option(MetricScaleOpt.none, "--metric-scale", help=METRIC_SCALE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on the twin (EM tracking with 80 ms latency compensated, asynchronous depth,
@@ -151,7 +169,8 @@ def live(
     estimated: the calibration workflow's, as `ar stability` and `serve` run on), calibration_source ("true" |
     "estimated"), calibration_summary (the workflow's errors against the twin; null with "true"), latency_label ("modelled": the simulated clock's latencies); plan (the plan's anatomy: name, structures, targets, paths) with --plan,
     views (updates, not_ok, tip_outside_volume, last_tip_lps_mm, files) with --views, review (review.json) with
-    --review.
+    --review; metric_scale ("none" | "motion") and depth_scale (with motion: the scale state at the end:
+    scale applied, determined, estimate, spread, n_total estimates, update cost).
     """
     import time as _time
 
@@ -214,7 +233,7 @@ def live(
                          camera=cal.camera_at((w, h)), latency_estimate_s=cal.latency_estimate_s,
                          tracker_latency_s=cal.true_latency_s)
         runner = twin_runner(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge,
-                             depth_size=(dw, dh), **chain)
+                             depth_size=(dw, dh), metric_scale=metric_scale.value, **chain)
         start = _time.perf_counter()
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
@@ -246,6 +265,9 @@ def live(
             "slicer": None if bridge is None else {"port": bridge.port, "transforms_sent": bridge.n_transforms,
                                                      "frames_sent": bridge.n_frames},
             "record": None if record is None else str(record), "meshes": written,
+            "metric_scale": metric_scale.value,
+            "depth_scale": (runner.pipeline.depth.counters().get("metric_scale")
+                            if runner.pipeline.depth is not None else None),
             **_processing_summary(processing_ms),
         }
         data.update(_finish_plan_outputs(twin.anatomy, the_plan, plan_views, tip_path, review,

@@ -56,6 +56,18 @@ Metrics (all against the twin's ground truth):
   they see exactly the same tracker samples; `sync_mismatch_mm` checks the replay of the chain's own); their
   annotation is placed with their pose on the same click frame's depth and projected with their pose;
 - `capture_to_depth_ms`, `capture_to_display_ms`: the chain's p50 (modelled), `_p95_ms` beside them.
+
+Metric scale (`metric_scale`, `"metric_scale"` in the JSON): "none" (the network's depth as it is) or "motion"
+(the chain makes it metric with its own tracked motion, `endoar.pipeline.metric_scale.MotionScale`; re-learned
+in every trial, no twin truth enters it). With "motion", `depth_*` / `filtered_depth_*` are the depth the chain
+uses (scaled; unscaled until the scale is determined), `unscaled_depth_mae_mm` the network's own,
+`scaled_depth_mae_mm` over the inferences once it was determined; the click is on the same frame as without a
+scale (`click_scaled`: whether the scale was determined by then; `click_when_scaled=True` makes it wait for
+the scale instead, as a UI showing "scale: learning" would - then the click frame differs from "none"); and
+`depth_scale_mean` (the applied scale over the inferences once determined), `depth_scale_final` (the running
+estimate at the end of each trial), `depth_scale_spread`, `n_scale_estimates` (well-determined pair estimates,
+all trials), `scale_determined_after_s`, and for scoring `depth_scale_ideal` (median true / predicted depth at
+the sphere: the scale that would have been right there; never given to the chain).
 """
 
 from __future__ import annotations
@@ -398,6 +410,15 @@ class StabilityTrial:
     sway_rms_mm: float = 0.0
     sync_mismatch_mm: float = 0.0
     describe: dict = field(default_factory=dict)
+    metric_scale: str = "none"
+    unscaled_depth_err_mm: np.ndarray | None = None
+    depth_scale: np.ndarray | None = None
+    ideal_scale: np.ndarray | None = None
+    scale_state: dict | None = None
+    scale_determined_s: float | None = None
+    click_t_s: float | None = None
+    scale_determined: np.ndarray | None = None
+    click_scaled: bool | None = None
 
     @property
     def main(self) -> ModeTrack:
@@ -446,7 +467,26 @@ class StabilityTrial:
             "annotation_error_3d_tracker_mm": _f(m.annotation_error_3d_tracker_mm),
             "pose_error_rms_mm": _f(m.pose_error_rms_mm), "sync_mismatch_mm": float(self.sync_mismatch_mm),
             "by_compensation": {k: v.to_dict() for k, v in self.modes.items()},
+            "metric_scale": self.metric_scale, "click_t_s": _f(self.click_t_s),
+            **({} if self.metric_scale == "none" else self._scale_dict()),
         }
+
+    def _scale_dict(self) -> dict:
+        u, sc, ideal = (np.zeros(0) if x is None else x for x in (self.unscaled_depth_err_mm, self.depth_scale,
+                                                                  self.ideal_scale))
+        st = self.scale_state or {}
+        applied = sc[sc != 1.0] if sc.size else sc
+        det = np.zeros(0, dtype=bool) if self.scale_determined is None else self.scale_determined
+        d, fd = self.depth_err_mm, self.filtered_depth_err_mm
+        return {"unscaled_depth_mae_mm": _f(np.mean(u)) if len(u) else None,
+                "scaled_depth_mae_mm": _f(np.mean(d[det])) if det.any() else None,
+                "scaled_filtered_depth_mae_mm": _f(np.mean(fd[det])) if det.any() else None,
+                "n_depth_scaled": int(det.sum()), "click_scaled": self.click_scaled,
+                "depth_scale_mean": _f(np.mean(applied)) if applied.size else None,
+                "depth_scale_final": st.get("estimate"), "depth_scale_spread": st.get("spread"),
+                "depth_scale_determined": st.get("determined"), "n_scale_estimates": st.get("n_total", 0),
+                "n_scale_attempts": st.get("n_attempts", 0), "scale_determined_after_s": _f(self.scale_determined_s),
+                "depth_scale_ideal": _f(np.median(ideal)) if ideal.size else None}
 
 
 @dataclass(frozen=True, eq=False)
@@ -527,6 +567,33 @@ class StabilityResult:
             extra[f"{prefix}_annotation_rpe_mm"] = self._mode(mode, "rpe_mm")
             extra[f"{prefix}_annotation_error_3d_mm"] = self._mode(mode, "annotation_error_3d_mm")
             extra[f"{prefix}_pose_error_rms_mm"] = self._mode(mode, "pose_error_rms_mm")
+        extra["metric_scale"] = self.settings.get("metric_scale", "none")
+        if extra["metric_scale"] != "none":
+            per = [t._scale_dict() for t in self.trials]
+            u = cat("unscaled_depth_err_mm") if all(t.unscaled_depth_err_mm is not None for t in self.trials) \
+                else np.zeros(0)
+            sc = [t.depth_scale for t in self.trials if t.depth_scale is not None]
+            sc = np.concatenate(sc) if sc else np.zeros(0)
+            applied = sc[sc != 1.0]
+            det = [t.scale_determined if t.scale_determined is not None else np.zeros(len(t.depth_err_mm), bool)
+                   for t in self.trials]
+            det = np.concatenate(det) if det else np.zeros(0, dtype=bool)
+            extra.update({
+                "unscaled_depth_mae_mm": _f(np.mean(u)) if len(u) else None,
+                "scaled_depth_mae_mm": _f(np.mean(d[det])) if det.any() else None,
+                "scaled_filtered_depth_mae_mm": _f(np.mean(fd[det])) if det.any() else None,
+                "n_depth_scaled": int(det.sum()),
+                "depth_scale_mean": _f(np.mean(applied)) if applied.size else None,
+                "depth_scale_final": _mean([p["depth_scale_final"] for p in per]),
+                "depth_scale_spread": _mean([p["depth_scale_spread"] for p in per]),
+                "n_scale_estimates": int(sum(p["n_scale_estimates"] or 0 for p in per)),
+                "n_scale_attempts": int(sum(p["n_scale_attempts"] or 0 for p in per)),
+                "n_trials_scale_determined": int(sum(bool(p["depth_scale_determined"]) for p in per)),
+                "scale_determined_after_s": _mean([p["scale_determined_after_s"] for p in per]),
+                "depth_scale_ideal": _mean([p["depth_scale_ideal"] for p in per]),
+                "click_t_s": _mean([t.click_t_s for t in self.trials]),
+                "n_clicks_scaled": int(sum(bool(t.click_scaled) for t in self.trials)),
+            })
         return {**out, **extra}
 
     def to_dict(self) -> dict:
@@ -571,7 +638,8 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
               gaze_deg: float = 5.0, tracker_latency_s: float = TRACKER_LATENCY_S,
               tracker_jitter_s: float = TRACKER_JITTER_S, video_latency=VIDEO_LATENCY_S, depth_latency="modelled",
               display_cost=DISPLAY_COST_S, tracker_options: dict | None = None, trajectory=None,
-              sphere_world=None, oracle_noise_mm: float = 0.1, click_after_s: float = 1.0) -> StabilityTrial:
+              sphere_world=None, oracle_noise_mm: float = 0.1, click_after_s: float = 1.0,
+              metric_scale="none", click_when_scaled: bool = False) -> StabilityTrial:
     """One trial (module docstring).
 
     Args:
@@ -595,6 +663,9 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
         click_after_s: the sphere is clicked on the first frame at or after this capture time with an OK pose,
             aligned depth and the sphere in view, s (the surgeon clicks once the scope moves; the replayed
             compensations click on the same frame, or on their first OK one after it).
+        metric_scale: "none" | "motion" (or a `MotionScale`): the chain's metric depth scale (module docstring).
+        click_when_scaled: with a metric scale, the click also waits until the scale is determined (default:
+            the same click frame as without one).
     """
     from endoar.ar.annotations import place_annotation, project_annotations
     from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD
@@ -621,7 +692,7 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
                          world_from_tracker=cal.world_from_tracker, camera=cal.camera,
                          video_latency=_latency_model(video_latency, seed + 11), depth_latency=depth_latency,
                          display_cost=_latency_model(display_cost, seed + 13), temporal_filter=temporal_filter,
-                         draw_structures=False, oracle_noise_mm=oracle_noise_mm)
+                         draw_structures=False, oracle_noise_mm=oracle_noise_mm, metric_scale=metric_scale)
     pipe = runner.pipeline
     true_cam = scene.camera
     size = tuple(true_cam.image_size)
@@ -647,7 +718,9 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
         return px, z, bool(seen)
 
     track = {m: {"t": [], "p": [], "pe": [], "st": [], "se": [], "ann": None} for m in modes}
-    d_t, d_raw, d_fil = [], [], []
+    d_t, d_raw, d_fil, d_uns, d_scale, d_ideal, d_det = [], [], [], [], [], [], []
+    scaled = runner.describe.get("metric_scale", "none") != "none"
+    determined_s = click_t = click_scaled = None
     n_frames = n_not_ok = n_hidden = n_false_hidden = 0
     mismatch = 0.0
     click_frame = None
@@ -657,13 +730,21 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
         est = fr.depth_estimate
         if fr.new_depth and est is not None and est.truth is not None:
             px_d, z_d, seen_d = project_sphere(np.asarray(est.truth.world_from_camera), est.truth.depth_mm)
+            if scaled and determined_s is None and est.depth_scale is not None and est.depth_scale.determined:
+                determined_s = est.t_ns / 1e9
             if seen_d:
-                dr = depth_at(est.raw_depth_mm, px_d, image_size=size)[0]
+                du = depth_at(est.raw_depth_mm, px_d, image_size=size)[0]  # the network's own
+                dr = du * est.scale  # the per-frame depth the chain uses (5x5 median: scales with it)
                 df = depth_at(est.depth_mm, px_d, image_size=size)[0]
                 if np.isfinite(dr) and np.isfinite(df):
                     d_t.append(est.t_ns / 1e9)
                     d_raw.append(abs(dr - z_d))
                     d_fil.append(abs(df - z_d))
+                    d_uns.append(abs(du - z_d))
+                    d_scale.append(est.scale)
+                    d_det.append(est.depth_scale is not None and est.depth_scale.determined)
+                    if du > 0:
+                        d_ideal.append(z_d / du)
         poses = {m: (fr.pose if m == compensation else syncs[m](fr.t_ns, fr.arrival_ns)) for m in modes}
         if fr.pose.ok:
             rep = syncs[compensation](fr.t_ns, fr.arrival_ns)
@@ -686,12 +767,15 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
         if main["ann"] is None:
             if not (seen and fr.pose.ok and fr.depth_aligned and fr.t_ns >= click_after_s * 1e9):
                 continue
+            if scaled and click_when_scaled and not (fr.depth_scale is not None and fr.depth_scale.determined):
+                continue
             try:
                 a = pipe.place_point(float(px_true[0]), float(px_true[1]), label="sphere")
             except EndoarError as exc:  # no depth there yet: try the next frame
                 logger.debug("click failed: %s", exc)
                 continue
-            main["ann"], click_frame = a, fr.frame_number
+            main["ann"], click_frame, click_t = a, fr.frame_number, fr.t_ns / 1e9
+            click_scaled = bool(fr.depth_scale is not None and fr.depth_scale.determined)
         if not seen:
             continue
         for m, pose in poses.items():  # the replayed compensations click on the same frame (or their first OK one)
@@ -730,7 +814,10 @@ def run_trial(scene, start_fraction: float, *, path: str = "fused", estimator=No
     return StabilityTrial(float(start_fraction), sphere, compensation, np.asarray(d_t), np.asarray(d_raw),
                           np.asarray(d_fil), pipe.latency_summary(), out, n_frames, n_not_ok, n_hidden,
                           n_false_hidden, float(traj.duration_s), float(traj.meta.get("sway_rms_mm", 0.0)),
-                          mismatch, dict(runner.describe))
+                          mismatch, dict(runner.describe), runner.describe.get("metric_scale", "none"),
+                          np.asarray(d_uns), np.asarray(d_scale), np.asarray(d_ideal),
+                          None if pipe.depth_scale is None else pipe.depth_scale.to_dict(), determined_s, click_t,
+                          np.asarray(d_det, dtype=bool), click_scaled)
 
 
 def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed: int = 0, image_size=(128, 128),
@@ -740,7 +827,8 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
                        calibration="estimated", compensation: str = "estimated",
                        tracker_latency_s: float = TRACKER_LATENCY_S, tracker_jitter_s: float = TRACKER_JITTER_S,
                        video_latency=VIDEO_LATENCY_S, display_cost=DISPLAY_COST_S, temporal_filter: bool = True,
-                       estimator=None, on_trial=None, torch_threads: int | None = 1) -> StabilityResult:
+                       estimator=None, on_trial=None, torch_threads: int | None = 1,
+                       metric_scale: str = "none", click_when_scaled: bool = False) -> StabilityResult:
     """Calibrate once, run `trials` trials and collect the metrics (module docstring).
 
     Args:
@@ -768,6 +856,9 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
         torch_threads: torch threads during the run for a network path (restored after; None: leave them). The
             inference time is modelled, so this changes the wall time only: on a shared 2-core CPU two
             OpenMP threads stall each other (10x slower inferences were seen under load).
+        metric_scale: "none" | "motion": the chain's metric depth scale from the tracked motion (module
+            docstring; re-learned in each trial).
+        click_when_scaled: with a metric scale, the click waits until it is determined (`run_trial`).
     """
     from endoar.pipeline.build import load_estimator
     from endoar.pipeline.clock import LatencyModel
@@ -778,6 +869,10 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
         trial_s = TRIAL_S if cycles is None else 2.0 * float(amplitude_mm) * int(cycles) / float(speed_mm_s)
     if not float(trial_s) > 0:
         raise ValueError(f"trial_s: expected > 0 s, got {trial_s}")
+    from endoar.pipeline.metric_scale import METRIC_SCALES
+
+    if metric_scale not in METRIC_SCALES:
+        raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)}, got {metric_scale!r}")
     t0 = time.perf_counter()
     own = scene is None
     restore_threads = None
@@ -813,7 +908,7 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
                   speed_mm_s=speed_mm_s, rate_hz=rate_hz, amplitude_mm=amplitude_mm, sway_mm=sway_mm,
                   gaze_deg=gaze_deg, tracker_latency_s=tracker_latency_s, tracker_jitter_s=tracker_jitter_s,
                   video_latency=video_latency, depth_latency=depth_latency, display_cost=display_cost,
-                  tracker_options=tracker_options)
+                  tracker_options=tracker_options, metric_scale=metric_scale, click_when_scaled=click_when_scaled)
         out = []
         for i, fr in enumerate(fractions):
             traj, sphere = trial_trajectory(scene, float(fr), trial_s=float(trial_s), speed_mm_s=speed_mm_s,
@@ -844,7 +939,8 @@ def evaluate_stability(scene=None, *, path: str = "fused", trials: int = 5, seed
                 "depth_latency": ("modelled: measured inference times (depth/weights/inference_ms.json)"
                                   if depth_latency_s is None else {"mean_ms": 1e3 * float(depth_latency_s),
                                                                    "jitter_ms": 0.0, "label": "modelled"}),
-                "temporal_filter": bool(temporal_filter)}
+                "temporal_filter": bool(temporal_filter), "metric_scale": metric_scale,
+                "click_when_scaled": bool(click_when_scaled)}
     return StabilityResult(path, tuple(out), size, time.perf_counter() - t0, src, cal, settings)
 
 

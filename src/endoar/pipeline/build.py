@@ -16,6 +16,10 @@ true ones only where none is given, and then `describe()` says so.
 
 Depth paths: "fused", "thesis", "raw" (`DepthEstimator` with the committed weights); "oracle": the twin's
 true depth plus Gaussian noise (tests, and when no weights exist - say so).
+
+Metric scale (`metric_scale`): "none" (the network's depth as it is, the default) or "motion": the depth is
+made metric with the chain's own tracked motion (`endoar.pipeline.metric_scale.MotionScale`: the scale that
+aligns pairs of inferences with the EM-tracked camera motion; the twin's truth never enters it).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from endoar.geometry.transforms import check_transform, invert_transform
 from endoar.pipeline.chain import ARPipeline
 from endoar.pipeline.clock import WALL_CLOCK, LatencyModel, SimulatedClock
 from endoar.pipeline.runner import Runner
-from endoar.pipeline.stages import DepthStage
+from endoar.pipeline.stages import METRIC_SCALES, DepthStage, MotionScale
 from endoar.streams.records import TrackingSample
 
 __all__ = ["DEPTH_PATHS", "COMPENSATIONS", "POSE_SOURCES", "twin_runner", "device_runner", "pose_source_of",
@@ -147,6 +151,15 @@ def oracle_predictor(depth_size, noise_mm: float = 0.1, seed: int = 0) -> Callab
     return predict
 
 
+def _check_metric_scale(metric_scale) -> None:
+    if not isinstance(metric_scale, MotionScale) and metric_scale not in METRIC_SCALES:
+        raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)} or a MotionScale, got {metric_scale!r}")
+
+
+def _scale_name(metric_scale) -> str:
+    return metric_scale if isinstance(metric_scale, str) else "motion"
+
+
 def _with_bridge(sinks: Sequence, bridge, pipeline: ARPipeline) -> list:
     out = list(sinks)
     if bridge is not None:
@@ -164,7 +177,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
                 overlay_scene: OverlayScene | None = None, draw_structures: bool = True, guidance="auto",
                 layers: OverlayLayers | None = None, annotations: AnnotationStore | None = None,
                 stale_ms: float = 100.0, recorder=None, bridge=None, sinks: Sequence = (),
-                exact_depth: bool | None = None, rate_hz: float | None = None) -> Runner:
+                exact_depth: bool | None = None, rate_hz: float | None = None, metric_scale="none") -> Runner:
     """The AR chain on the twin, on a simulated clock (module docstring).
 
     Args:
@@ -195,9 +208,11 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
         bridge: a started `SlicerBridge` (a sink; it sends the chain's annotations), or None.
         exact_depth: tight occlusion test (default: on for the oracle path).
         rate_hz: video frame rate (default: the trajectory's samples).
+        metric_scale: "none" | "motion" (module docstring; `DepthStage`), or a `MotionScale` on the depth
+            camera (its own settings).
 
     Raises:
-        ValueError: unknown depth path / compensation. DataError: weights missing for a network path.
+        ValueError: unknown depth path / compensation / metric scale. DataError: weights missing for a network path.
         ShapeError: a camera of another size than the scene's.
     """
     from endoar.devices.em import DEFAULT_TRACKER_FROM_WORLD, EMToolSpec, SensorCoils, SimulatedEMTracker
@@ -207,6 +222,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
         raise ValueError(f"depth_path: expected one of {list(DEPTH_PATHS)}, got {depth_path!r}")
     if compensation not in COMPENSATIONS:
         raise ValueError(f"compensation: expected one of {list(COMPENSATIONS)}, got {compensation!r}")
+    _check_metric_scale(metric_scale)
     if camera is not None and not isinstance(camera, CameraModel):
         raise ShapeError(f"camera: expected a CameraModel or None, got {type(camera).__name__}")
     if camera is not None and tuple(camera.image_size) != tuple(scene.camera.image_size):
@@ -240,7 +256,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
         depth_latency = inference_latency(depth_path, seed=int(seed) + 3)
     clock = SimulatedClock()
     depth = DepthStage(predict, cam, depth_size=size, temporal_filter=temporal_filter, latency=depth_latency,
-                       clock=clock)
+                       clock=clock, metric_scale=metric_scale)
     if overlay_scene is None and draw_structures:
         overlay_scene = OverlayScene.from_anatomy(scene.anatomy)
     if isinstance(guidance, str):
@@ -270,7 +286,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
                         "camera": "true" if camera is None else "given"},
         "depth_size": list(size), "display_size": list(cam.image_size),
         "depth_latency": None if depth_latency is None else depth_latency.describe(),
-        "video_latency": runner.video_latency.describe(),
+        "video_latency": runner.video_latency.describe(), "metric_scale": _scale_name(metric_scale),
     }
     return runner
 
@@ -284,7 +300,7 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
                   bridge=None,
                   clock: Callable[[], int] = WALL_CLOCK, log_every_s: float = 10.0, guidance=None,
                   stop_on_source_end: bool = True, pose_source: str | None = None,
-                  depth_source: str | None = None) -> Runner:
+                  depth_source: str | None = None, metric_scale="none") -> Runner:
     """The AR chain on real devices (video + tracker Sources), on the wall clock (threads).
 
     Args:
@@ -301,10 +317,12 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
             `delay_line`, so the chain keeps the video's throughput with a slow tracker).
         pose_source, depth_source: what `describe` says the pose and the depth come from (default: the
             tracker's kind, `pose_source_of`; the estimator's `path`, "network", or "none").
+        metric_scale: "none" | "motion": the depth made metric with the tracked motion (module docstring).
         others: as `ARPipeline` / `Runner`.
 
     Raises:
-        ShapeError: camera not a CameraModel. FrameError: a transform not rigid. ValueError: bad latency.
+        ShapeError: camera not a CameraModel. FrameError: a transform not rigid. ValueError: bad latency or
+            metric scale.
         TypeError: an estimator that is neither form.
     """
     import math
@@ -316,12 +334,13 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         raise ValueError(f"latency_s: expected a finite latency within +-10 s, got {latency_s!r}")
     if not (math.isfinite(float(wait_ms)) and float(wait_ms) >= 0):
         raise ValueError(f"wait_ms: expected >= 0 ms, got {wait_ms!r}")
+    _check_metric_scale(metric_scale)
     depth = None
     if estimator is not None:
         view = camera if not undistort else CameraModel(K=camera.K, dist=np.zeros(5), image_size=camera.image_size)
         size = tuple(camera.image_size) if depth_size is None else tuple(int(v) for v in depth_size)
         depth = DepthStage(network_predictor(estimator, size), view, depth_size=size,
-                           temporal_filter=temporal_filter, latency=None, clock=clock)
+                           temporal_filter=temporal_filter, latency=None, clock=clock, metric_scale=metric_scale)
     lat_ns = int(round(lat * 1e9))
     pipeline = ARPipeline(camera, sensor_from_camera=sensor_from_camera, world_from_tracker=world_from_tracker,
                           tool=tool, depth=depth, latency_ns=lat_ns, undistort=undistort, warp=warp,
@@ -344,5 +363,6 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         "calibration": {"handeye": "given", "registration": "given", "camera": "given"},
         "depth_size": None if depth is None else list(size),
         "display_size": list(camera.image_size), "depth_latency": None, "video_latency": None,
+        "metric_scale": _scale_name(metric_scale) if depth is not None else "none",
     }
     return runner

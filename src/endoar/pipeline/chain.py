@@ -174,6 +174,13 @@ class ARPipeline:
             return self._latest
 
     @property
+    def depth_scale(self):
+        """The metric depth scale's current state (`DepthScale`), or None (no depth, or metric_scale "none")."""
+        if self.depth is None or self.depth.metric_scale is None:
+            return None
+        return self.depth.metric_scale.state
+
+    @property
     def latency_ns(self) -> int:
         return self.sync.latency_ns
 

@@ -3,7 +3,8 @@
     sync      SyncStage      tracker samples -> world_from_camera at the frame's capture time (eq. 4.1)
     undistort UndistortStage optional: the chain then works on the ideal pinhole image
     depth     DepthStage     the newest frame -> depth at the network's size, asynchronously; its result
-                             carries the time, number and pose of its frame (`DepthEstimate`)
+                             carries the time, number and pose of its frame (`DepthEstimate`); optionally
+                             made metric with the tracked motion (`MotionScale`, before the filter)
     warp      WarpStage      the latest depth warped into the current frame with the two poses
     annotate  AnnotateStage  stored annotations (world frame) projected into the frame, occlusion-tested
     guide     GuideStage     the scope tip's distance to the critical structures
@@ -37,13 +38,15 @@ from endoar.depth.temporal import DepthWarper, TemporalDepthFilter
 from endoar.errors import ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.pipeline.clock import LatencyModel, is_simulated
+from endoar.pipeline.metric_scale import METRIC_SCALES, DepthScale, MotionScale
 from endoar.pipeline.sync import PoseBuffer
 from endoar.streams.latest import LatestValue
 from endoar.streams.records import now_ns
 from endoar.streams.synced import SyncedPose, SyncStatus
 
-__all__ = ["POSE_LOOKUPS", "DepthEstimate", "ARFrame", "SyncStage", "UndistortStage", "DepthStage", "WarpStage",
-           "AnnotateStage", "GuideStage", "OverlayStage", "missing_pose", "RateLimitedLog"]
+__all__ = ["POSE_LOOKUPS", "METRIC_SCALES", "DepthScale", "MotionScale", "DepthEstimate", "ARFrame", "SyncStage",
+           "UndistortStage", "DepthStage", "WarpStage", "AnnotateStage", "GuideStage", "OverlayStage", "missing_pose",
+           "RateLimitedLog"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,17 +87,18 @@ class DepthEstimate:
     """One depth inference and the frame it was computed on.
 
     Attributes:
-        depth_mm: (dh, dw) float32 z-depth at the depth size, mm, NaN invalid (temporally filtered when the
-            filter is on).
-        raw_depth_mm: (dh, dw) float32 the estimator's output, mm.
+        depth_mm: (dh, dw) float32 z-depth at the depth size, mm, NaN invalid (multiplied by the metric scale
+            when there is one, then temporally filtered when the filter is on).
+        raw_depth_mm: (dh, dw) float32 the estimator's output, mm (unscaled, unfiltered).
         t_ns: capture time of its frame, ns.
         frame_number: its frame's number.
         world_from_camera: (4, 4) pose of its frame, mm, or None when that pose was not OK (it cannot then be
             warped into other frames).
         ready_ns: when the result became available, ns (simulated: arrival + modelled latency).
-        compute_ms: measured CPU time of the inference and the filter, ms.
+        compute_ms: measured CPU time of the inference, the metric scale's update and the filter, ms.
         seq: inferences so far (1 for the first).
         truth: the twin's ground truth of its frame (scoring only), or None.
+        depth_scale: the metric scale state applied to it (`DepthScale`, metric_scale "motion"), or None.
     """
 
     depth_mm: np.ndarray
@@ -106,10 +110,22 @@ class DepthEstimate:
     compute_ms: float
     seq: int
     truth: Any = None
+    depth_scale: DepthScale | None = None
 
     @property
     def capture_to_depth_ms(self) -> float:
         return (self.ready_ns - self.t_ns) / 1e6
+
+    @property
+    def scale(self) -> float:
+        """The factor applied to the estimator's depth (1.0 without a metric scale, or until determined)."""
+        return 1.0 if self.depth_scale is None else float(self.depth_scale.scale)
+
+    @property
+    def per_frame_depth_mm(self) -> np.ndarray:
+        """(dh, dw) float32 the per-frame (unfiltered) depth the chain uses: `raw_depth_mm` times `scale`, mm."""
+        s = self.scale
+        return self.raw_depth_mm if s == 1.0 else (self.raw_depth_mm * np.float32(s))
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,6 +186,11 @@ class ARFrame:
         return self.pose.status
 
     @property
+    def depth_scale(self) -> DepthScale | None:
+        """The metric scale state of the latest depth (`DepthEstimate.depth_scale`), or None (none / no depth)."""
+        return None if self.depth_estimate is None else self.depth_estimate.depth_scale
+
+    @property
     def depth_age_ms(self) -> float:
         """How much older the depth's frame is than this one, ms (NaN: no depth)."""
         return float("nan") if self.depth_t_ns is None else (self.t_ns - self.depth_t_ns) / 1e6
@@ -196,6 +217,7 @@ class ARFrame:
             "annotations_visible": {p.id: p.visible.tolist() for p in self.projected},
             "guidance": None if self.guidance is None else self.guidance.to_dict(),
             "errors": list(self.errors),
+            "depth_scale": None if self.depth_scale is None else self.depth_scale.to_dict(),
         }
 
 
@@ -265,7 +287,9 @@ class DepthStage:
         camera: the display camera; the depth camera is `camera.scaled(depth_size)`.
         depth_size: (dw, dh) of the depth maps, px (default the display size).
         temporal_filter: fuse depth over time with the tracked motion (`TemporalDepthFilter`; reset while
-            the pose is not OK).
+            the pose is not OK, and when the applied metric scale changes by more than 5 %).
+        metric_scale: "none" (the estimator's depth as it is), "motion" (a `MotionScale` on the depth camera
+            with its defaults), or a `MotionScale`: the depth is multiplied by its running scale before the filter.
         latency: inference latency on a simulated clock (`LatencyModel`); None: the measured compute time.
         clock: the clock stamping results of the worker thread, ns.
     """
@@ -273,7 +297,8 @@ class DepthStage:
     name = "depth"
 
     def __init__(self, predict: Predictor, camera: CameraModel, *, depth_size=None, temporal_filter: bool = False,
-                 latency: LatencyModel | None = None, clock: Callable[[], int] | None = None) -> None:
+                 latency: LatencyModel | None = None, clock: Callable[[], int] | None = None,
+                 metric_scale: str | MotionScale = "none") -> None:
         if not callable(predict):
             raise TypeError(f"predict: expected a callable (image, frame_number, truth) -> depth, got {type(predict).__name__}")
         size = tuple(camera.image_size) if depth_size is None else tuple(int(v) for v in depth_size)
@@ -286,6 +311,17 @@ class DepthStage:
         self.filter = None
         if temporal_filter:
             self.filter = TemporalDepthFilter(self.camera)
+        if isinstance(metric_scale, MotionScale):
+            self.metric_scale: MotionScale | None = metric_scale
+        elif metric_scale in METRIC_SCALES:
+            self.metric_scale = MotionScale(self.camera) if metric_scale == "motion" else None
+        else:
+            raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)} or a MotionScale, got {metric_scale!r}")
+        if self.metric_scale is not None and tuple(self.metric_scale.camera.image_size) != self.size:
+            raise ShapeError(f"metric_scale: its camera is {tuple(self.metric_scale.camera.image_size)}, the depth "
+                             f"size {self.size}")
+        self._filter_scale = 1.0  # the scale the filter's state was built with
+        self.scale_ms: collections.deque = collections.deque(maxlen=1024)  # the last scale updates, ms
         self.clock = clock or now_ns
         self._latest: DepthEstimate | None = None
         self._pending: DepthEstimate | None = None  # simulated: computed, not ready yet
@@ -310,12 +346,21 @@ class DepthStage:
             if raw.shape != (h, w):
                 raise ShapeError(f"depth: expected a ({h}, {w}) depth map, mm, got shape {raw.shape}")
             wfc = np.array(pose.world_from_tool) if pose.ok else None
-            fused = raw
+            fused, scale = raw, None
+            if self.metric_scale is not None:
+                s0 = time.perf_counter()
+                scale = self.metric_scale.update(raw, wfc, t_ns)
+                self.scale_ms.append(1e3 * (time.perf_counter() - s0))
+                if scale.scale != 1.0:
+                    fused = raw * np.float32(scale.scale)
+                if self.filter is not None and abs(math.log(scale.scale / self._filter_scale)) > math.log(1.05):
+                    self.filter.reset()  # its state is at another scale
+                    self._filter_scale = scale.scale
             if self.filter is not None:
                 if wfc is None:
                     self.filter.reset()  # the motion between frames is unknown
                 else:
-                    fused = self.filter(raw, wfc)
+                    fused = self.filter(fused, wfc)
         except Exception as exc:  # never kill the chain: counted, logged, the previous result kept
             with self._lock:
                 self.errors += 1
@@ -329,7 +374,7 @@ class DepthStage:
             self.last_error = None
             seq = self._seq
         ready = start_ns + (self.latency.sample_ns() if self.latency is not None else int(round(ms * 1e6)))
-        return DepthEstimate(fused, raw, int(t_ns), int(frame_number), wfc, int(ready), ms, seq, truth)
+        return DepthEstimate(fused, raw, int(t_ns), int(frame_number), wfc, int(ready), ms, seq, truth, scale)
 
     # ------------------------------------------------------------------ the chain's calls
     def offer(self, image, t_ns: int, frame_number: int, pose: SyncedPose, now_ns: int, truth=None) -> float:
@@ -371,6 +416,9 @@ class DepthStage:
             self._latest = self._pending = None
         if self.filter is not None:
             self.filter.reset()
+        if self.metric_scale is not None:
+            self.metric_scale.reset()
+        self._filter_scale = 1.0
 
     # ------------------------------------------------------------------ worker thread (wall clock)
     @property
@@ -420,10 +468,16 @@ class DepthStage:
 
     def counters(self) -> dict:
         ms = np.asarray(self.compute_ms)
-        return {"computed": self._seq, "errors": self.errors, "inputs_dropped": self.dropped,
-                "compute_p50_ms": float(np.percentile(ms, 50)) if ms.size else None,
-                "compute_p95_ms": float(np.percentile(ms, 95)) if ms.size else None,
-                "latency": None if self.latency is None else self.latency.describe()}
+        out = {"computed": self._seq, "errors": self.errors, "inputs_dropped": self.dropped,
+               "compute_p50_ms": float(np.percentile(ms, 50)) if ms.size else None,
+               "compute_p95_ms": float(np.percentile(ms, 95)) if ms.size else None,
+               "latency": None if self.latency is None else self.latency.describe()}
+        if self.metric_scale is not None:
+            sm = np.asarray(self.scale_ms)
+            out["metric_scale"] = {**self.metric_scale.state.to_dict(),
+                                   "update_p50_ms": float(np.percentile(sm, 50)) if sm.size else None,
+                                   "update_max_ms": float(sm.max()) if sm.size else None}
+        return out
 
 
 class WarpStage:
