@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 TWIN_DATA = "endoar twin dataset --scene nasal --frames 24 --size 128x128 --seed 4 --backend raycast"
+CANDIDATE = "fused_wide.pt"
 SINUS = "EndoscopyDepthEstimation-Pytorch/example_training_data_root/bag_1/_start_004259_end_004629_stride_25_segment_13"
 
 
@@ -52,12 +53,15 @@ def pin_sinus(weights: Path, shared: Path) -> dict:
         out = Path(tmp) / "set"
         write_sfm_eval_set(segment, out, (256, 256))
         paths = {}
-        for path in ("brightness", "fused", "raw", "thesis"):
-            r = evaluate(out, path=path, alignment="median")
+        for path in ("brightness", "fused", "raw", "thesis", "fused_wide"):
+            if path == "fused_wide":  # the candidate beside the default (TRAINING.md)
+                r, model = evaluate(out, path="fused", model=weights / CANDIDATE, alignment="median"), CANDIDATE
+            else:
+                r = evaluate(out, path=path, alignment="median")
+                model = None if path == "brightness" else WEIGHT_FILES["depth" if path in ("raw", "thesis") else path]
             m = r.median
             paths[path] = {"abs_rel": _round(m["abs_rel"]), "rmse_mm": _round(m["rmse_mm"]), "delta1": _round(m["delta1"]),
-                           "scale_mean": _round(m["scale_mean"]), "scale_std": _round(m["scale_std"]),
-                           "model": None if path == "brightness" else WEIGHT_FILES["depth" if path in ("raw", "thesis") else path]}
+                           "scale_mean": _round(m["scale_mean"]), "scale_std": _round(m["scale_std"]), "model": model}
     doc = {"data": f"../shared/data/{SINUS}",
            "set": "write_sfm_eval_set(segment, out, (256, 256)): 35 frames, sparse SfM depth",
            "alignment": "median (per-image median scaling; SfM depth is scale-free)",
