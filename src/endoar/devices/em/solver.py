@@ -15,6 +15,11 @@ from endoar.errors import ShapeError
 from endoar.geometry.so3 import exp_so3, exp_so3_one, left_jacobian_so3, skew
 from endoar.geometry.transforms import make_transform
 
+#: A cold start whose best fit has a quality (weighted RMS residual, ~1 at the noise level) above this is refined
+#: again from 4x as many grid seeds, up to COLD_MAX_SEEDS.
+COLD_RETRY_QUALITY = 10.0
+COLD_MAX_SEEDS = 64
+
 
 # ---------------------------------------------------------------------- solver
 @dataclass(frozen=True, eq=False)
@@ -101,7 +106,12 @@ class EMPoseSolver:
         lo[2] = max(lo[2], 0.5 * vol.lo_mm[2])  # never behind (or at) the generator's face
         hi = vol.hi_mm + grid_margin_mm
         axes = [np.arange(lo[k], hi[k] + 1e-9, grid_step_mm) for k in range(3)]
-        self._grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        coarse = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        # near the generator's face the field changes faster than the step: a grid of half the step there
+        half = 0.5 * grid_step_mm
+        near = [np.arange(lo[0], hi[0] + 1e-9, half), np.arange(lo[1], hi[1] + 1e-9, half),
+                np.arange(lo[2] + half, min(hi[2], lo[2] + 3.0 * grid_step_mm) + 1e-9, grid_step_mm)]
+        self._grid = np.concatenate([coarse, np.stack(np.meshgrid(*near, indexing="ij"), axis=-1).reshape(-1, 3)])
         self._grid_b = generator.gain * generator.field(self._grid)  # (G, K, 3)
         self._c = generator.coil_positions_mm
         self._m = generator.coil_moments
@@ -314,8 +324,8 @@ class EMPoseSolver:
         return out
 
     # ------------------------------------------------------------------ cold start
-    def grid_candidates(self, voltages) -> np.ndarray:
-        """Cold-start seeds: the `n_candidates` best grid poses for measured voltages (S, K).
+    def grid_candidates(self, voltages, n: int | None = None) -> np.ndarray:
+        """Cold-start seeds: the `n` (default `n_candidates`) best grid poses for measured voltages (S, K).
 
         At every grid point each coil's axis follows from the linear least squares
         `min_n sum_i w_i^2 (gain B_i(p) . n - V_i)^2`, normalised to unit length before the grid point
@@ -334,7 +344,7 @@ class EMPoseSolver:
         axes = axes / np.maximum(np.linalg.norm(axes, axis=-1, keepdims=True), 1e-300)
         pred = np.einsum("gki,gsi->gsk", bg, axes)
         res = np.einsum("sk,gsk->g", w2, (pred - vm) ** 2)
-        best = np.argsort(res)[: self.n_candidates]
+        best = np.argsort(res)[: self.n_candidates if n is None else int(n)]
         n_est = axes[best]
         if self.dof == 5:
             rot = shortest_arc_rotation(n_est[:, 0])
@@ -382,16 +392,28 @@ class EMPoseSolver:
         elif not cold:
             t, rot, cost, conv, it = self._lm_one(seeds[0, :3, 3], seeds[0, :3, :3], vm, self._weights(vm))
         else:
-            nb = len(seeds)
-            t, rot, cost, conv, it = self._lm(
-                seeds[:, :3, 3].copy(), seeds[:, :3, :3].copy(), np.broadcast_to(vm, (nb,) + vm.shape),
-                np.broadcast_to(self._weights(vm), (nb,) + vm.shape), tol_mm=self.tol_mm * 1e-2,
-            )  # (a cold start is rare and dominated by the grid: converge tighter)
-            k = int(np.nanargmin(np.where(np.isfinite(cost), cost, np.inf))) if np.any(np.isfinite(cost)) else 0
-            t, rot, cost, conv, it = t[k], rot[k], cost[k], conv[k], it[k]
+            t, rot, cost, conv, it = self._cold(vm, seeds)
+            n = self.n_candidates
+            while not self._quality(cost) <= COLD_RETRY_QUALITY and n < COLD_MAX_SEEDS:
+                # a poor fit from the best grid seeds: near the generator the field changes faster than the grid
+                # step, so the right basin may rank lower; refine 4x as many seeds (up to COLD_MAX_SEEDS)
+                n *= 4
+                more = self._cold(vm, self.grid_candidates(vm, n))
+                if more[2] < cost:
+                    t, rot, cost, conv, it = more
         pose = self._canonical(t, rot)
         ok = bool(conv) and math.isfinite(cost) and bool(np.isfinite(pose).all())
         return EMSolution(pose, math.sqrt(cost / max(self.n_meas - self.dof, 1)), ok, int(it), cold)
+
+    def _cold(self, vm, seeds):
+        """LM from every seed at once; the lowest-cost result (t, rot, cost, converged, iterations)."""
+        nb = len(seeds)
+        t, rot, cost, conv, it = self._lm(
+            seeds[:, :3, 3].copy(), seeds[:, :3, :3].copy(), np.broadcast_to(vm, (nb,) + vm.shape),
+            np.broadcast_to(self._weights(vm), (nb,) + vm.shape), tol_mm=self.tol_mm * 1e-2,
+        )  # (a cold start is rare and dominated by the grid: converge tighter)
+        k = int(np.nanargmin(np.where(np.isfinite(cost), cost, np.inf))) if np.any(np.isfinite(cost)) else 0
+        return t[k], rot[k], cost[k], conv[k], it[k]
 
     def solve_batch(self, voltages, initial) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Many independent warm-started solves at once (vectorised LM).
