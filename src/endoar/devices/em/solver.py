@@ -401,6 +401,10 @@ class EMPoseSolver:
                 more = self._cold(vm, self.grid_candidates(vm, n))
                 if more[2] < cost:
                     t, rot, cost, conv, it = more
+            if not conv:  # the basin is found; polish with the warm solve's own stopping rule
+                polished = self._lm_one(t, rot, vm, self._weights(vm))
+                if polished[3] and polished[2] <= cost * (1.0 + 1e-6) + 1e-18:
+                    t, rot, cost, conv, it = polished[0], polished[1], polished[2], polished[3], it + polished[4]
         pose = self._canonical(t, rot)
         ok = bool(conv) and math.isfinite(cost) and bool(np.isfinite(pose).all())
         return EMSolution(pose, math.sqrt(cost / max(self.n_meas - self.dof, 1)), ok, int(it), cold)
