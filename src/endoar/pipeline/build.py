@@ -38,7 +38,8 @@ from endoar.geometry.transforms import check_transform, invert_transform
 from endoar.pipeline.chain import ARPipeline
 from endoar.pipeline.clock import WALL_CLOCK, LatencyModel, SimulatedClock
 from endoar.pipeline.runner import Runner
-from endoar.pipeline.stages import METRIC_SCALES, DepthStage, MotionScale
+from endoar.pipeline.metric_scale import check_metric_scale, metric_scale_name
+from endoar.pipeline.stages import DepthStage
 from endoar.streams.records import TrackingSample
 
 __all__ = ["DEPTH_PATHS", "COMPENSATIONS", "POSE_SOURCES", "twin_runner", "device_runner", "pose_source_of",
@@ -151,15 +152,6 @@ def oracle_predictor(depth_size, noise_mm: float = 0.1, seed: int = 0) -> Callab
     return predict
 
 
-def _check_metric_scale(metric_scale) -> None:
-    if not isinstance(metric_scale, MotionScale) and metric_scale not in METRIC_SCALES:
-        raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)} or a MotionScale, got {metric_scale!r}")
-
-
-def _scale_name(metric_scale) -> str:
-    return metric_scale if isinstance(metric_scale, str) else "motion"
-
-
 def _with_bridge(sinks: Sequence, bridge, pipeline: ARPipeline) -> list:
     out = list(sinks)
     if bridge is not None:
@@ -222,7 +214,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
         raise ValueError(f"depth_path: expected one of {list(DEPTH_PATHS)}, got {depth_path!r}")
     if compensation not in COMPENSATIONS:
         raise ValueError(f"compensation: expected one of {list(COMPENSATIONS)}, got {compensation!r}")
-    _check_metric_scale(metric_scale)
+    check_metric_scale(metric_scale)
     if camera is not None and not isinstance(camera, CameraModel):
         raise ShapeError(f"camera: expected a CameraModel or None, got {type(camera).__name__}")
     if camera is not None and tuple(camera.image_size) != tuple(scene.camera.image_size):
@@ -286,7 +278,7 @@ def twin_runner(scene, trajectory, *, depth_path: str = "fused", estimator=None,
                         "camera": "true" if camera is None else "given"},
         "depth_size": list(size), "display_size": list(cam.image_size),
         "depth_latency": None if depth_latency is None else depth_latency.describe(),
-        "video_latency": runner.video_latency.describe(), "metric_scale": _scale_name(metric_scale),
+        "video_latency": runner.video_latency.describe(), "metric_scale": metric_scale_name(metric_scale),
     }
     return runner
 
@@ -334,7 +326,7 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         raise ValueError(f"latency_s: expected a finite latency within +-10 s, got {latency_s!r}")
     if not (math.isfinite(float(wait_ms)) and float(wait_ms) >= 0):
         raise ValueError(f"wait_ms: expected >= 0 ms, got {wait_ms!r}")
-    _check_metric_scale(metric_scale)
+    check_metric_scale(metric_scale)
     depth = None
     if estimator is not None:
         view = camera if not undistort else CameraModel(K=camera.K, dist=np.zeros(5), image_size=camera.image_size)
@@ -363,6 +355,6 @@ def device_runner(video=None, tracker=None, *, camera: CameraModel, sensor_from_
         "calibration": {"handeye": "given", "registration": "given", "camera": "given"},
         "depth_size": None if depth is None else list(size),
         "display_size": list(camera.image_size), "depth_latency": None, "video_latency": None,
-        "metric_scale": _scale_name(metric_scale) if depth is not None else "none",
+        "metric_scale": metric_scale_name(metric_scale) if depth is not None else "none",
     }
     return runner

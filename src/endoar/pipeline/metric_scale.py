@@ -49,7 +49,7 @@ from endoar.depth.temporal import ScaleEstimate, estimate_scale_from_motion
 from endoar.geometry.camera import CameraModel
 from endoar.geometry.transforms import invert_transform
 
-__all__ = ["METRIC_SCALES", "DepthScale", "MotionScale"]
+__all__ = ["METRIC_SCALES", "DepthScale", "MotionScale", "check_metric_scale", "metric_scale_name"]
 
 logger = logging.getLogger(__name__)
 
@@ -280,3 +280,15 @@ class MotionScale:
         if spread <= self.max_spread:
             self._determined = True
             self._applied = math.exp(med)
+
+
+def check_metric_scale(metric_scale) -> None:
+    """Raise ValueError unless `metric_scale` is one of `METRIC_SCALES` or a `MotionScale`."""
+    if not isinstance(metric_scale, MotionScale) and metric_scale not in METRIC_SCALES:
+        raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)} or a MotionScale, got {metric_scale!r}")
+
+
+def metric_scale_name(metric_scale) -> str:
+    """"none" / "motion" for an option or a `MotionScale` (what the chain reports)."""
+    check_metric_scale(metric_scale)
+    return metric_scale if isinstance(metric_scale, str) else "motion"

@@ -38,7 +38,7 @@ from endoar.depth.temporal import DepthWarper, TemporalDepthFilter
 from endoar.errors import ShapeError
 from endoar.geometry.camera import CameraModel
 from endoar.pipeline.clock import LatencyModel, is_simulated
-from endoar.pipeline.metric_scale import METRIC_SCALES, DepthScale, MotionScale
+from endoar.pipeline.metric_scale import METRIC_SCALES, DepthScale, MotionScale, check_metric_scale
 from endoar.pipeline.sync import PoseBuffer
 from endoar.streams.latest import LatestValue
 from endoar.streams.records import now_ns
@@ -311,12 +311,9 @@ class DepthStage:
         self.filter = None
         if temporal_filter:
             self.filter = TemporalDepthFilter(self.camera)
-        if isinstance(metric_scale, MotionScale):
-            self.metric_scale: MotionScale | None = metric_scale
-        elif metric_scale in METRIC_SCALES:
-            self.metric_scale = MotionScale(self.camera) if metric_scale == "motion" else None
-        else:
-            raise ValueError(f"metric_scale: expected one of {list(METRIC_SCALES)} or a MotionScale, got {metric_scale!r}")
+        check_metric_scale(metric_scale)
+        self.metric_scale: MotionScale | None = (metric_scale if isinstance(metric_scale, MotionScale) else
+                                                 MotionScale(self.camera) if metric_scale == "motion" else None)
         if self.metric_scale is not None and tuple(self.metric_scale.camera.image_size) != self.size:
             raise ShapeError(f"metric_scale: its camera is {tuple(self.metric_scale.camera.image_size)}, the depth "
                              f"size {self.size}")

@@ -100,7 +100,7 @@ def _real_figure(estimators: dict):
         rgb, mask = load_real_frame(f, SIZE)
         axes[i, 0].imshow(rgb)
         for j, (path, (est, info)) in enumerate(estimators.items()):
-            depth, raw = _predict_one(est, rgb, info)
+            (depth,), (raw,) = _predict(est, [rgb], info)
             if raw.styled_rgb is not None:
                 axes[i, 1].imshow(raw.styled_rgb)
             im = axes[i, 2 + j].imshow(np.ma.masked_invalid(np.where(mask, depth, np.nan)), cmap=cmap, vmin=0.0, vmax=25.0)
@@ -113,13 +113,6 @@ def _real_figure(estimators: dict):
         a.set_yticks([])
     fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.7, label="z-depth (mm)")
     return fig
-
-
-def _predict_one(est, rgb, info):
-    from endoar.depth.evaluate import predict_frames
-
-    depth, raw = predict_frames(est, [rgb], run_size=info["train_size"])
-    return depth[0], raw[0]
 
 
 def _generalisation(sec, out_dir, estimators: dict) -> dict:

@@ -366,12 +366,19 @@ def _parse_size(size) -> tuple[int, int]:
     return w, h
 
 
+def _endoscopic_style(config: dict):
+    """The endoscopic style a dataset renders with (`_scope_and_style`; the default style when "standard")."""
+    from endoar.render.shading import EndoscopicStyle
+
+    return _scope_and_style(config)[1].get("endoscopic", EndoscopicStyle())
+
+
 def _dataset_texture(config: dict):
     """((seed, texels, period, style key), (level0, level1)): the mucosa texture the workers' shaders
     will use, made once here (`make_mucosa_texture`) and sent to them (`preload_mucosa_texture`)."""
-    from endoar.render.shading import EndoscopicStyle, _style_key, make_mucosa_texture
+    from endoar.render.shading import _style_key, make_mucosa_texture
 
-    style = _scope_and_style(config)[1].get("endoscopic", EndoscopicStyle())
+    style = _endoscopic_style(config)
     key = (int(config["seed"]), int(style.texture_px), float(style.texture_period_mm), _style_key(style))
     return key, make_mucosa_texture(*key)
 
@@ -437,7 +444,6 @@ def write_dataset(
     """
     t_start = time.perf_counter()
     t_start_mono = time.monotonic()
-    from endoar.render.shading import EndoscopicStyle
     from endoar.twin.scene import SCENES, load_scene_anatomy
 
     if scene_factory is None and scene_name not in SCENES:
@@ -557,7 +563,7 @@ def write_dataset(
         "seed": int(seed),
         "phantom_seed": pseed if scene_name != "iladder" else None,
         "appearance": appearance,
-        "endoscopic_style": _scope_and_style(config)[1].get("endoscopic", EndoscopicStyle()).to_dict(),
+        "endoscopic_style": _endoscopic_style(config).to_dict(),
         "n_frames": n,
         "image_size": [w, h],
         "styles": list(styles),
