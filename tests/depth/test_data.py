@@ -118,6 +118,44 @@ def test_exception_bad_inputs(toy, tmp_path):
         DepthFrames([toy], "synthetic")[6]
 
 
+def test_feature_mixed_style_draws_each_sample_from_one_of_the_two_styles(toy):
+    syn, endo = DepthFrames([toy], "synthetic"), DepthFrames([toy], "endoscopic")
+    mixed = DepthFrames([toy], "mixed", seed=5)
+    assert mixed.field_stop  # the loss stays inside the field stop whichever style is drawn
+    drawn = []
+    for epoch in range(12):
+        mixed.set_epoch(epoch)
+        for i in range(len(mixed)):
+            image = mixed[i]["image"]
+            style = mixed.style_of(i)
+            ref = syn if style == "synthetic" else endo
+            other = endo if style == "synthetic" else syn
+            assert np.array_equal(image, ref[i]["image"]) and not np.array_equal(image, other[i]["image"])
+            assert np.array_equal(mixed[i]["depth"], ref[i]["depth"])
+            drawn.append(style == "endoscopic")
+    # 72 draws at p = 0.5: the share of endoscopic samples lies in [0.3, 0.7] with probability > 0.999
+    assert 0.3 <= np.mean(drawn) <= 0.7
+    again = DepthFrames([toy], "mixed", seed=5)
+    again.set_epoch(11)
+    assert [again.style_of(i) for i in range(len(again))] == [mixed.style_of(i) for i in range(len(mixed))]
+    with pytest.raises(DataError, match="endoscopic"):
+        DepthFrames([_without_style(toy, "endoscopic")], "mixed")
+
+
+def _without_style(root, style):
+    """A copy of a twin dataset with one style's images removed from its index."""
+    import json
+    import shutil
+
+    out = root.parent / f"without_{style}"
+    if not out.exists():
+        shutil.copytree(root, out)
+        index = json.loads((out / "index.json").read_text())
+        index["styles"] = [s for s in index["styles"] if s != style]
+        (out / "index.json").write_text(json.dumps(index))
+    return out
+
+
 def test_feature_synthetic_domain(toy):
     ys = SyntheticImages([toy], (32, 32), seed=0)
     x = ys[0]

@@ -15,6 +15,7 @@ from endoar.depth.data import write_toy_dataset
 from endoar.depth.infer import load_model
 from endoar.depth.style_train import train_style
 from endoar.depth.train import checkpoint_path, lr_at, train_depth
+from endoar.errors import DataError
 
 TINY = dict(size=(32, 32), width=4, net_depth=2, batch_size=2, threads=1, progress=False, log_every=1)
 TINY_STYLE = dict(size=(32, 32), width=4, n_blocks=1, disc_width=8, disc_layers=2, batch_size=1, threads=1, progress=False,
@@ -104,6 +105,27 @@ def test_feature_lr_schedules():
     assert lr_at(99, 100, 1e-3) == pytest.approx(0.05e-3, rel=0.05)
     assert lr_at(10, 100, 2e-4, schedule="linear", floor=0.0) == 2e-4
     assert lr_at(75, 100, 2e-4, schedule="linear", floor=0.0) == pytest.approx(1e-4)
+
+
+def test_feature_init_starts_from_the_given_weights(toy, tmp_path):
+    src = train_depth([toy], tmp_path / "src.pt", kind="depth", steps=3, seed=4, **TINY)
+    # lr 1e-8: one step moves no weight by more than ~1e-8, so the started net's weights equal its source's
+    # (the normalisation layers' running statistics do move with the step's batch)
+    fused = train_depth([toy], tmp_path / "f.pt", kind="fused", input_style="mixed", steps=1, lr=1e-8, seed=9,
+                        init=src.out, **TINY)
+    a, (b, meta) = _state(src.out)[0], _state(fused.out)
+    assert a.keys() == b.keys()
+    weights = [k for k in a if "running_" not in k and "num_batches" not in k]
+    assert len(weights) > 10
+    assert max(float((a[k] - b[k]).abs().max()) for k in weights) < 1e-6
+    assert meta["settings"]["init"]["kind"] == "depth" and len(meta["settings"]["init"]["sha256"]) == 64
+    assert meta["settings"]["input_style"] == "mixed"
+    scratch = train_depth([toy], tmp_path / "s.pt", kind="fused", steps=1, lr=1e-8, seed=9, **TINY)
+    assert not _same(_state(scratch.out)[0], b)
+    with pytest.raises(DataError, match="network"):
+        train_depth([toy], tmp_path / "w.pt", kind="fused", steps=1, init=src.out, **{**TINY, "width": 8})
+    with pytest.raises(DataError, match="does not exist"):
+        train_depth([toy], tmp_path / "w.pt", kind="fused", steps=1, init=tmp_path / "missing.pt", **TINY)
 
 
 def test_exception_bad_arguments(toy, tmp_path):

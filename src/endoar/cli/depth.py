@@ -25,6 +25,7 @@ class Kind(str, Enum):
 class Input(str, Enum):
     synthetic = "synthetic"
     endoscopic = "endoscopic"
+    mixed = "mixed"
     translated = "translated"
 
 
@@ -55,8 +56,9 @@ def train(
     data: List[Path] = typer.Option(..., "--data", help="Twin dataset folder (repeat for several)."),
     out: Path = typer.Option(..., "--out", help="Model file to write, e.g. depth.pt (checkpoint <OUT>.ckpt, log <OUT stem>.log.jsonl)."),
     kind: Kind = typer.Option(Kind.depth, "--kind", help="depth (DepthNet, thesis) or fused (FusedDepthNet, endoscopic input)."),
-    input_style: Optional[Input] = typer.Option(None, "--input", help="synthetic | endoscopic | translated (endoscopic through "
-                                                "--generator); default synthetic for depth, endoscopic for fused."),
+    input_style: Optional[Input] = typer.Option(None, "--input", help="synthetic | endoscopic | mixed (each sample one of the "
+                                                "two) | translated (endoscopic through --generator); default synthetic "
+                                                "for depth, endoscopic for fused."),
     generator: Optional[Path] = typer.Option(None, "--generator", help="Generator model file for --input translated."),
     steps: int = typer.Option(1000, "--steps", min=1, max=1_000_000, help="Optimiser steps."),
     batch: int = typer.Option(8, "--batch", min=1, max=256, help="Samples per step and process."),
@@ -77,6 +79,8 @@ def train(
     si_weight: float = typer.Option(0.0, "--si-weight", min=0.0, max=100.0,
                                     help="Weight of a scale-invariant log-depth term added to the thesis loss "
                                          "(Eigen et al. 2014; 0: the thesis loss alone)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this model file's weights (same network "
+                                        "configuration; a depth model may start a fused net)."),
     as_json: bool = JSON_OPT,
 ) -> None:
     """Train a depth network with the thesis loss (lambda L1 + (1 - SSIM)/2 + gradient L1, lambda 0.1).
@@ -96,11 +100,13 @@ def train(
             raise UserError("--generator: --input translated needs the generator model file")
         if not generator.is_file():
             raise UserError(f"--generator: file {generator} not found")
+    if init is not None and not init.is_file():
+        raise UserError(f"--init: file {init} not found")
     result = train_depth(dirs, out, kind=kind.value, input_style=style, steps=steps, batch_size=batch, lr=lr, size=(w, h),
                          seed=seed, width=width, net_depth=net_depth, generator=generator, augment=augment,
                          invalid=invalid.value, checkpoint_every=checkpoint_every, resume=resume,
                          progress=progress and not as_json, threads=threads, shading_prior=shading_prior,
-                         si_weight=si_weight)
+                         si_weight=si_weight, init=init)
     if result.world_size > 1 and int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun only rank 0 reports
     emit(result.to_dict(), as_json, title="depth train")

@@ -65,7 +65,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-INPUT_STYLES = ("synthetic", "endoscopic")
+INPUT_STYLES = ("synthetic", "endoscopic", "mixed")
+MIXED_ENDOSCOPIC_FRACTION = 0.5  # "mixed": the share of samples drawn in the endoscopic style
 INVALID_POLICIES = ("far", "ignore")
 #: Field-stop radius of the twin's endoscopic style, fraction of half the smaller image side
 #: (`endoar.render.shading.EndoscopicStyle.field_stop`).
@@ -224,7 +225,10 @@ class DepthFrames:
 
     Args:
         data_dirs: one folder or a list of folders written by `endoar twin dataset`.
-        input_style: "synthetic" or "endoscopic" (the image the network sees).
+        input_style: "synthetic", "endoscopic" (the image the network sees) or "mixed": each sample, each epoch, one
+            of the two (endoscopic with probability `MIXED_ENDOSCOPIC_FRACTION`, seeded by (seed, epoch, index)), so a
+            net sees the same geometry with and without texture, specular, auto-exposure and the camera's artefacts
+            and learns what both share (shading and geometry).
         size: (width, height) px to resize to; None keeps the datasets' size (all must agree then).
         augment: an `Augment`, or None for none.
         invalid: "far" (no-ground-truth pixels are trained towards 25 mm) or "ignore" (left out of the loss).
@@ -250,9 +254,11 @@ class DepthFrames:
         if invalid not in INVALID_POLICIES:
             raise ValueError(f"invalid: expected one of {list(INVALID_POLICIES)}, got {invalid!r}")
         self.twins = _open_twins(data_dirs)
+        needed = ("synthetic", "endoscopic") if input_style == "mixed" else (input_style,)
         for t in self.twins:
-            if input_style not in t.styles:
-                raise DataError(f"{t.root}: has styles {list(t.styles)}, not {input_style!r}")
+            for style in needed:
+                if style not in t.styles:
+                    raise DataError(f"{t.root}: has styles {list(t.styles)}, not {style!r}")
         sizes = {tuple(int(v) for v in t.image_size) for t in self.twins}
         if size is None:
             if len(sizes) != 1:
@@ -262,7 +268,7 @@ class DepthFrames:
         self.input_style, self.invalid, self.seed = input_style, invalid, int(seed)
         self.augment = augment
         self.depth_range_mm = tuple(depth_range_mm or DEPTH_RANGE_MM)
-        self.field_stop = (input_style == "endoscopic") if field_stop is None else bool(field_stop)
+        self.field_stop = (input_style in ("endoscopic", "mixed")) if field_stop is None else bool(field_stop)
         self.epoch = 0
         self._offsets = np.cumsum([0] + [len(t) for t in self.twins])
         self._stops = [field_stop_mask(self._scaled_camera(t)) for t in self.twins] if self.field_stop else None
@@ -284,11 +290,18 @@ class DepthFrames:
         k = int(np.searchsorted(self._offsets, i, side="right") - 1)
         return k, int(i - self._offsets[k])
 
+    def style_of(self, i: int) -> str:
+        """The style sample i is drawn in this epoch ("synthetic" or "endoscopic")."""
+        if self.input_style != "mixed":
+            return self.input_style
+        u = sample_rng(self.seed, self.epoch, int(i), stream=3).random()
+        return "endoscopic" if u < MIXED_ENDOSCOPIC_FRACTION else "synthetic"
+
     def raw(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(rgb (H, W, 3) uint8 of the input style, depth_mm (H, W) float32 NaN invalid) at the working size."""
+        """(rgb (H, W, 3) uint8 of sample i's style, depth_mm (H, W) float32 NaN invalid) at the working size."""
         k, j = self.locate(int(i))
         rec = self.twins[k][j]
-        return _resize_rgb(rec[f"rgb_{self.input_style}"], self.size), _resize_depth(rec["depth_mm"], self.size)
+        return _resize_rgb(rec[f"rgb_{self.style_of(i)}"], self.size), _resize_depth(rec["depth_mm"], self.size)
 
     def __getitem__(self, i: int) -> dict:
         from endoar.depth.infer import normalised_from_depth

@@ -60,7 +60,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 KINDS = ("depth", "fused")
-INPUTS = ("synthetic", "endoscopic", "translated")
+INPUTS = ("synthetic", "endoscopic", "mixed", "translated")
 _CKPT_FORMAT = "endoar-train-checkpoint"
 
 
@@ -342,6 +342,25 @@ def _check_common(steps, batch_size, lr, size, checkpoint_every, log_every) -> t
 
 
 # ---------------------------------------------------------------------- depth training
+def _load_init(net, init) -> dict:
+    """Copy the weights of model file `init` into `net`; -> {"path", "kind", "sha256"} for the record.
+
+    Raises:
+        DataError: unreadable file, a generator, or a network configuration other than `net`'s.
+    """
+    import hashlib
+
+    from endoar.depth.infer import load_model
+
+    src, src_kind, src_config, _ = load_model(init)
+    if src_kind not in KINDS:
+        raise DataError(f"init: {init} holds kind {src_kind!r}, expected one of {list(KINDS)}")
+    if dict(src_config) != dict(net.config):
+        raise DataError(f"init: {init} has network {src_config}, this run builds {net.config}")
+    net.load_state_dict(src.state_dict())
+    return {"path": str(init), "kind": src_kind, "sha256": hashlib.sha256(Path(init).read_bytes()).hexdigest()}
+
+
 def train_depth(
     data_dirs,
     out,
@@ -370,6 +389,7 @@ def train_depth(
     on_log: Callable[[dict], None] | None = None,
     shading_prior: bool = False,
     si_weight: float = 0.0,
+    init=None,
 ) -> TrainResult:
     """Train a depth network (thesis loss, Adam) on twin datasets and write it to `out`.
 
@@ -378,8 +398,9 @@ def train_depth(
         out: model file to write (`save_model`; kind `kind`). Checkpoint `<out>.ckpt`, log
             `<out stem>.log.jsonl`.
         kind: "depth" (`DepthNet`) or "fused" (`FusedDepthNet`).
-        input_style: "synthetic", "endoscopic" or "translated" (endoscopic frames through the frozen
-            CycleGAN `generator`); default "synthetic" for "depth", "endoscopic" for "fused".
+        input_style: "synthetic", "endoscopic", "mixed" (each sample one of the two, `endoar.depth.data.DepthFrames`)
+            or "translated" (endoscopic frames through the frozen CycleGAN `generator`); default "synthetic" for
+            "depth", "endoscopic" for "fused".
         steps: optimiser steps.
         batch_size: samples per step and process.
         lr: peak Adam learning rate (warm-up, cosine decay).
@@ -402,6 +423,8 @@ def train_depth(
         on_log: called with each logged row (rank 0).
         shading_prior: the net corrects the shading prior in log depth (`endoar.depth.nets.DepthNet`).
         si_weight: weight of the scale-invariant log term added to the thesis loss (`depth_loss(w_si=...)`).
+        init: a model file (`save_model`) whose weights start the run instead of random ones; its network
+            configuration must equal this run's (a "depth" file may start a "fused" net: the same layers).
 
     Returns:
         `TrainResult`.
@@ -442,6 +465,9 @@ def train_depth(
         if shading_prior:
             net_kwargs["shading_prior"] = True
         net = make_net(kind, **net_kwargs)
+        init_source = None
+        if init is not None:
+            init_source = _load_init(net, init)
         gen, gen_source = None, None
         if input_style == "translated":
             if isinstance(generator, torch.nn.Module):
@@ -463,6 +489,8 @@ def train_depth(
                     "generator": gen_source}
         if si_weight:  # only when used, so earlier checkpoints still resume
             settings["si_weight"] = float(si_weight)
+        if init_source is not None:
+            settings["init"] = init_source
         opt = torch.optim.Adam(net.parameters(), lr=lr)
         ckpt = checkpoint_path(out)
         start, rows, prev_seconds = 0, [], 0.0
