@@ -74,6 +74,26 @@ def test_feature_trial_motion_sways_and_keeps_the_sphere_in_view(scene):
     assert np.sqrt(np.mean(lateral**2)) > 0.5
 
 
+def test_feature_sphere_is_within_range_of_the_trial_that_looks_at_it():
+    """The sphere is chosen by its distance from the lens: phantom seed 1 at 0.35 of the airway looks down a long
+    passage, the nearest-centre wall point with z in [6, 20] mm sat at the edge of the view ~28 mm away, and the
+    trial that turned to look at it never saw it (beyond the 25 mm depth range)."""
+    from endoar.twin.scene import TwinScene
+
+    sc = TwinScene.nasal(seed=1, image_size=(128, 128))
+    try:
+        for fraction, seed in ((0.35, 2), (0.45, 3)):
+            traj, sphere = trial_trajectory(sc, fraction, trial_s=1.0, seed=seed)
+            start = traj.world_from_camera[0]
+            assert 6.0 - 1e-6 <= np.linalg.norm(sphere - start[:3, 3]) <= 20.0 + 1e-6
+            p_cam = np.linalg.inv(start)[:3] @ np.r_[sphere, 1.0]
+            u, v = sc.camera.project(p_cam[None], distort=True)[0]
+            depth = sc.render(start, frame_index=0, styles=()).depth_mm
+            assert depth[int(round(v)), int(round(u))] == pytest.approx(p_cam[2], abs=0.5)  # seen, on the wall
+    finally:
+        sc.close()
+
+
 @pytest.fixture(scope="module")
 def estimated(scene):
     # the calibration workflow once (rendered boards, pivot, registration), then one 2 s trial, oracle depth

@@ -15,7 +15,7 @@ jitter of the order of their measured CPU time at 128 x 128). All these latencie
 latency discrepancy is *measured* on the run against the twin's truth (`latency_labels`).
 
 Protocol (per trial): a virtual sphere is put on the airway wall (the smooth wall point nearest the image
-centre, 6-20 mm ahead, seen from the trial's start pose); for `trial_s` (30 s) the scope is pushed and pulled
+centre, 6-20 mm from the lens, seen from the trial's start pose); for `trial_s` (30 s) the scope is pushed and pulled
 along the centreline at `speed_mm_s` (3 mm/s, `amplitude_mm` 3 mm per push) while swaying across it
 (`sway_mm` 1.5 mm, Lissajous of 5.3 / 7.9 s periods, bounded by the airway's clearance) and its gaze
 wanders up to `gaze_deg` (5 deg) about the sphere (`twin.trajectories.forward_backward_sway`), sampled at
@@ -228,7 +228,12 @@ def true_calibration() -> StabilityCalibration:
 # ---------------------------------------------------------------------- geometry of the protocol
 def sphere_target(scene, traj_start_pose, min_mm: float = 6.0, max_mm: float = 20.0,
                   max_slope: float = 1.5) -> np.ndarray:
-    """The wall point nearest the image centre with true depth in [min_mm, max_mm], world frame, mm.
+    """The wall point nearest the image centre whose true distance from the lens is in [min_mm, max_mm], world
+    frame, mm.
+
+    Distance, not z-depth: the trial's camera turns to look at the point, so its depth in the trial is about its
+    distance now (a point at the edge of the wide field of view at z = 20 mm is ~29 mm away, beyond the depth
+    range, and was never seen in the trial that looked at it).
 
     Smooth wall is preferred: the depth range of the pixel's 5 x 5 neighbourhood (the window the depth
     is read with), as a slope dz / dx = range * f / (4 px * z), must be under `max_slope` (1.5: the wall
@@ -246,14 +251,18 @@ def sphere_target(scene, traj_start_pose, min_mm: float = 6.0, max_mm: float = 2
     h, w = d.shape
     vv, uu = np.mgrid[0:h, 0:w]
     filled = np.where(np.isfinite(d), d, np.inf)
-    spread = maximum_filter(filled, size=5, mode="nearest") - minimum_filter(filled, size=5, mode="nearest")
+    with np.errstate(invalid="ignore"):  # inf - inf where no wall in the window: not smooth
+        spread = maximum_filter(filled, size=5, mode="nearest") - minimum_filter(filled, size=5, mode="nearest")
     f = 0.5 * (cam.fx + cam.fy)
-    ok = np.isfinite(d) & (d >= min_mm) & (d <= max_mm)
+    pixels = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
+    ray_per_z = np.linalg.norm(cam.backproject(pixels, np.ones(len(pixels)), undistort=True), axis=1).reshape(h, w)
+    distance = np.where(np.isfinite(d), d * ray_per_z, np.nan)
+    ok = np.isfinite(d) & (distance >= min_mm) & (distance <= max_mm)
     smooth = ok & (spread * f < max_slope * 4.0 * np.where(ok, d, np.inf))
     if smooth.any():
         ok = smooth
     if not ok.any():
-        raise ValueError(f"no wall pixel with depth in [{min_mm}, {max_mm}] mm in the start view")
+        raise ValueError(f"no wall pixel at a distance in [{min_mm}, {max_mm}] mm in the start view")
     r2 = np.where(ok, (uu - cam.cx) ** 2 + (vv - cam.cy) ** 2, np.inf)
     iv, iu = np.unravel_index(int(np.argmin(r2)), r2.shape)
     p_cam = cam.backproject(np.array([[float(iu), float(iv)]]), np.array([float(d[iv, iu])]), undistort=True)[0]
