@@ -73,6 +73,24 @@ def test_feature_eval_json_keys_and_alignment(capsys, toy, tiny_model):
     assert med["ssim"] == pytest.approx(none["ssim"]) and med["nrmse"] == pytest.approx(none["nrmse"])  # always unaligned
     _in_range(none)
     assert none["median"]["abs_rel"] <= none["abs_rel"] + 1e-9 or none["abs_rel"] < 0.05  # median scaling helps an unscaled net
+    bands = none["by_range_mm"]
+    assert list(bands) == ["0-5", "5-10", "10-15", "15-25"]
+    assert sum(b["n_pixels"] for b in bands.values()) > 0
+
+
+def test_feature_range_band_errors_analytic():
+    from endoar.depth.evaluate import range_band_errors
+
+    gt = np.tile(np.linspace(1.0, 24.0, 64), (64, 1))  # depth grows from left to right, 1-24 mm
+    bias = np.where(gt < 10.0, 1.0, 3.0)  # +1 mm near, +3 mm from 10 mm on
+    views = [gt + bias, gt - bias]
+    bands = range_band_errors(views, [gt, gt], [None, np.ones_like(gt, bool)])
+    assert bands["0-5"]["mae_mm"] == pytest.approx(1.0) and bands["5-10"]["mae_mm"] == pytest.approx(1.0)
+    assert bands["10-15"]["mae_mm"] == pytest.approx(3.0) and bands["15-25"]["mae_mm"] == pytest.approx(3.0)
+    assert bands["5-10"]["views_within_2mm"] == 1.0 and bands["10-15"]["views_within_2mm"] == 0.0
+    assert bands["0-5"]["n_views"] == 2 and bands["0-5"]["n_pixels"] == 2 * 64 * int(np.sum(gt[0] < 5.0))
+    empty = range_band_errors([gt], [np.full_like(gt, np.nan)], [None])
+    assert empty["0-5"]["n_views"] == 0 and np.isnan(empty["0-5"]["mae_mm"])
 
 
 def test_feature_eval_plain_folder(capsys, toy, tmp_path, tiny_model):

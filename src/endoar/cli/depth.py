@@ -141,7 +141,9 @@ def evaluate_cmd(
     rmse_mm, delta1} on the metric prediction; "median": {abs_rel, rmse_mm, delta1, scale_mean,
     scale_std} after per-image median scaling (s = median(gt) / median(pred), the SCARED / C3VD
     convention); path, data, model, style_model, input, backend, size, resized, valid_fraction,
-    ms_per_frame, seconds, thesis (Table 4.1).
+    ms_per_frame, seconds, thesis (Table 4.1); by_range_mm {"0-5" | "5-10" | "10-15" | "15-25": {mae_mm,
+    view_median_mm, views_within_2mm, n_views, n_pixels}}: the metric error by true-depth band, as predicted
+    (not on SfM sets, whose depth has no scale).
     """
     from endoar.depth.evaluate import evaluate
 

@@ -47,6 +47,8 @@ __all__ = [
     "build_estimator",
     "predict_frames",
     "evaluate",
+    "range_band_errors",
+    "RANGE_BANDS_MM",
     "TemporalResult",
     "temporal_consistency",
     "temporal_figure",
@@ -58,6 +60,50 @@ logger = logging.getLogger(__name__)
 #: Thesis section 4.4.2: MAE between reference and predicted depth along forward-backward paths, mm.
 THESIS_TEMPORAL_MAE_MM = (1.1330, 0.9957)
 _SUB_KEYS = ("abs_rel", "rmse_mm", "delta1")
+#: Distance bands of `by_range_mm`, mm of true depth: where an annotation is placed matters (AR bar: 2 mm).
+RANGE_BANDS_MM = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 25.0))
+#: A view counts in a band's `views_within_2mm` when it has at least this many ground-truth pixels in it.
+MIN_BAND_PIXELS = 20
+
+
+def range_band_errors(preds, gts, masks, bands=RANGE_BANDS_MM, within_mm: float = 2.0,
+                      min_pixels: int = MIN_BAND_PIXELS) -> dict:
+    """Metric depth error by true-depth band, as predicted (no scaling): what a click at that distance would get.
+
+    Args:
+        preds, gts: sequences of (H, W) predicted / true depth, mm (NaN: none).
+        masks: sequence of (H, W) bool or None (scored pixels).
+        bands: (lo, hi) mm pairs, lo <= depth < hi.
+        within_mm: the per-view threshold of `views_within`.
+        min_pixels: a view counts in a band when it has this many scored pixels there.
+
+    Returns:
+        {"LO-HI": {"mae_mm" (mean |error| over the band's pixels of all views), "view_median_mm" (median over
+        views of each view's median |error|), "views_within_2mm" (share of views whose median |error| < within_mm),
+        "n_views", "n_pixels"}}; NaN figures where no view qualifies.
+    """
+    out = {}
+    for lo, hi in bands:
+        total, n_pix, per_view = 0.0, 0, []
+        for p, g, m in zip(preds, gts, masks):
+            ok = np.isfinite(g) & np.isfinite(p) & (g >= lo) & (g < hi)
+            if m is not None:
+                ok &= m
+            n = int(ok.sum())
+            if n == 0:
+                continue
+            err = np.abs(p[ok] - g[ok])
+            total, n_pix = total + float(err.sum()), n_pix + n
+            if n >= min_pixels:
+                per_view.append(float(np.median(err)))
+        v = np.asarray(per_view)
+        out[f"{lo:g}-{hi:g}"] = {
+            "mae_mm": total / n_pix if n_pix else math.nan,
+            "view_median_mm": float(np.median(v)) if v.size else math.nan,
+            f"views_within_{within_mm:g}mm": float(np.mean(v < within_mm)) if v.size else math.nan,
+            "n_views": int(v.size), "n_pixels": n_pix,
+        }
+    return out
 
 
 # ---------------------------------------------------------------------- frames to score
@@ -387,6 +433,8 @@ def evaluate(data_dir, path: str = "fused", model=None, style_model=None, alignm
                    "scored": "ssim / nrmse / abs_rel at the top level: pixels with ground truth within the range "
                              "(inside the field stop); 'fov': the whole field stop, no ground truth = far, both "
                              "clamped to the range"}
+    if not (frames.root / "sfm_set.json").is_file():  # metric ground truth (an SfM set's has no scale)
+        metrics = {**metrics, "by_range_mm": range_band_errors(preds, gts, masks)}
     h, w = next(iter(sizes))
     info = {
         "path": path,
