@@ -24,6 +24,7 @@ import numpy as np
 
 from endoar.errors import DataError
 from endoar.geometry.transforms import check_transform
+from endoar.render.shading import _dot_into
 
 __all__ = ["SceneGeometry", "GBuffer", "RaycastBackend", "as_mesh_dict"]
 
@@ -307,7 +308,9 @@ class RaycastBackend:
         rays = self._rays_camera if self._all_rays_ok else np.where(self._ray_ok[:, None], self._rays_camera, 0.0)
         dirs_w = rows_times(rays, rot)  # camera z = 1 rays in world axes
         origin_local = origin - geo.centre_world
-        hit, u, v = self._first_hits(origin_local + self.near_mm * dirs_w, dirs_w)
+        origins = np.multiply(dirs_w, self.near_mm)  # origin + near * dir, without a second temporary
+        origins += origin_local
+        hit, u, v = self._first_hits(origins, dirs_w)
         if not self._all_rays_ok:
             hit[~self._ray_ok] = -1
         ok = hit >= 0
@@ -324,16 +327,20 @@ class RaycastBackend:
             u, v = u.astype(np.float32), v.astype(np.float32)
             w0 = 1.0 - u - v
             cn = self._corner_normals_planar  # (3 corners, 3 comps, F)
-            ns = np.empty((len(faces), 3), dtype=np.float32)
+            ns = np.empty((3, len(faces)), dtype=np.float32)  # world normals, planar (comp, ray)
+            tmp = np.empty(len(faces), dtype=np.float32)
             for j in range(3):
-                c = np.take(cn[0, j], faces)
+                c = np.take(cn[0, j], faces, out=ns[j])
                 c *= w0
-                c += np.take(cn[1, j], faces) * u
-                c += np.take(cn[2, j], faces) * v
-                ns[:, j] = c
-            flip = np.where(denom > 0, -1.0, 1.0).astype(np.float32)
-            ns *= (flip / np.sqrt(np.maximum(np.einsum("ij,ij->i", ns, ns), 1e-24)))[:, None]
-            normals_c = rows_times(ns, rot.T.astype(np.float32))  # world -> camera: R^T n
+                c += np.multiply(np.take(cn[1, j], faces, out=tmp), u, out=tmp)
+                c += np.multiply(np.take(cn[2, j], faces, out=tmp), v, out=tmp)
+            # unit length, facing the camera: flip / |n| (|n|^2 summed as the interleaved einsum does)
+            scale = _dot_into(ns, ns, np.empty_like(tmp), tmp)
+            np.maximum(scale, np.float32(1e-24), out=scale)
+            np.sqrt(scale, out=scale)
+            np.divide(np.where(denom > 0, np.float32(-1.0), np.float32(1.0)), scale, out=scale)
+            ns *= scale
+            normals_c = rows_times(ns.T, rot.T.astype(np.float32))  # world -> camera: R^T n
         else:
             normals_c = np.zeros((len(faces), 3), dtype=np.float32)
         ids = np.take(geo.mesh_ids, faces) if all_ok else np.where(ok, geo.mesh_ids[faces], -1).astype(np.int16)

@@ -181,12 +181,15 @@ def encode_gamma(linear, gamma: float = 2.2) -> np.ndarray:
 def _encode_gamma_planes(planes, gamma: float, order=(0, 1, 2)) -> np.ndarray:
     """`encode_gamma` of float32 (h, w) planes, interleaved into (h, w, C) uint8 in `order`."""
     lut = _gamma_lut(float(gamma))
+    x = np.empty(planes[0].shape, np.float32)  # scratch planes, reused per channel
+    idx = np.empty(planes[0].shape, np.int32)
     out = []
     for c in order:
-        x = planes[c] * np.float32(4095.0)
+        np.multiply(planes[c], np.float32(4095.0), out=x)
         x += np.float32(0.5)
         np.clip(x, 0, 4095, out=x)
-        out.append(lut[x.astype(np.int32)])
+        np.copyto(idx, x, casting="unsafe")  # truncation, as astype(np.int32)
+        out.append(np.take(lut, idx))
     return cv2.merge(out)
 
 
@@ -665,7 +668,8 @@ class EndoscopicShader:
         pose = np.asarray(world_from_camera, dtype=np.float64)
         rot, t = pose[:3, :3], pose[:3, 3]
         points_world = np.matmul(gbuffer.points_camera, rot.T)
-        points_world += t
+        rows = points_world.reshape(h, w * 3)  # a view: + t on whole rows (the same adds, no 3-wide inner loop)
+        rows += np.tile(t, w)
         pc, n = lighting.pc, lighting.n
         tmp = np.empty((h, w), np.float32)
         r32 = rot.astype(np.float32)

@@ -94,10 +94,8 @@ def encode_depth_png(depth_mm) -> np.ndarray:
     d = np.asarray(depth_mm, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         units = np.rint(d * DEPTH_UNITS_PER_MM)
-        ok = np.isfinite(units) & (units >= 1) & (units <= np.iinfo(np.uint16).max)
-    out = np.zeros(d.shape, dtype=np.uint16)
-    out[ok] = units[ok].astype(np.uint16)
-    return out
+        ok = (units >= 1) & (units <= np.iinfo(np.uint16).max)  # False for NaN and +-inf
+    return np.where(ok, units, 0.0).astype(np.uint16)
 
 
 def decode_depth_png(units) -> np.ndarray:

@@ -239,7 +239,8 @@ class TwinScene:
         depth = self.endoscope.clip_depth(f.depth_mm)
         mask = np.isfinite(depth)
         ids = self._id_lut[f.ids]  # -1 indexes the trailing -1
-        visible = tuple(int(i) for i in np.unique(ids[mask]) if i >= 0)
+        counts = np.bincount(ids[mask].astype(np.intp) + 1, minlength=1)[1:]  # pixels per id (a -1 counts in the dropped bin)
+        visible = tuple(int(i) for i in np.flatnonzero(counts))
         return TwinFrame(
             world_from_camera=pose,
             world_from_sensor=pose @ self.endoscope.camera_from_sensor,
