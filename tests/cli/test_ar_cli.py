@@ -25,10 +25,21 @@ def test_feature_ar_stability_json_contract(capsys, tmp_path):
 
 
 def test_exception_ar_stability_bad_args(capsys):
-    for argv in (["--size", "12x"], ["--trials", "0"], ["--amplitude", "-1"], ["--path", "nope"]):
+    for argv in (["--size", "12x"], ["--trials", "0"], ["--amplitude", "-1"], ["--path", "nope"],
+                 ["--model", "/no/such/model.pt"], ["--path", "oracle", "--model", __file__]):
         assert main(["ar", "stability", *argv, "--json"]) == 2
         out, err = capsys.readouterr()
         assert out == "" and err.strip() and "Traceback" not in err
+
+
+def test_feature_load_estimator_of_a_model_file():
+    from endoar.depth.infer import default_weights_dir
+    from endoar.pipeline.build import load_estimator
+
+    wd = default_weights_dir()
+    default, standard = load_estimator("fused"), load_estimator("fused", wd / "fused_standard.pt")
+    assert standard is not default and load_estimator("fused", str(wd / "fused_standard.pt")) is standard  # cached
+    assert load_estimator("fused", wd / "fused.pt") is not standard
 
 
 def test_exception_serve_bad_args(capsys):

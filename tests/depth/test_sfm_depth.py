@@ -61,11 +61,11 @@ def test_brightness_baseline_reproduces_the_issue_figures(sfm_set):
     assert const["abs_rel"] == pytest.approx(0.110, abs=0.003)
 
 
-@pytest.mark.parametrize("path", ["fused", "raw", "fused_wide"])
+@pytest.mark.parametrize("path", ["fused", "raw", "fused_wide", "fused_standard"])
 def test_committed_models_figures_do_not_drift(sfm_set, path):
     out, _ = sfm_set
     pinned = json.loads((default_weights_dir() / "eval_real_sinus.json").read_text())["paths"][path]
-    if path == "fused_wide":  # the committed candidate beside the default fused.pt
+    if path.startswith("fused_"):  # a committed fused net beside the default fused.pt
         r = evaluate(out, path="fused", model=default_weights_dir() / pinned["model"], alignment="median")
     else:
         r = evaluate(out, path=path, alignment="median")

@@ -17,7 +17,8 @@ import tempfile
 from pathlib import Path
 
 TWIN_DATA = "endoar twin dataset --scene nasal --frames 24 --size 128x128 --seed 4 --backend raycast"
-CANDIDATE = "fused_wide.pt"
+#: committed fused nets beside the default fused.pt (TRAINING.md): pinned too, loaded with --model
+CANDIDATES = {"fused_wide": "fused_wide.pt", "fused_standard": "fused_standard.pt"}
 SINUS = "EndoscopyDepthEstimation-Pytorch/example_training_data_root/bag_1/_start_004259_end_004629_stride_25_segment_13"
 
 
@@ -53,9 +54,10 @@ def pin_sinus(weights: Path, shared: Path) -> dict:
         out = Path(tmp) / "set"
         write_sfm_eval_set(segment, out, (256, 256))
         paths = {}
-        for path in ("brightness", "fused", "raw", "thesis", "fused_wide"):
-            if path == "fused_wide":  # the candidate beside the default (TRAINING.md)
-                r, model = evaluate(out, path="fused", model=weights / CANDIDATE, alignment="median"), CANDIDATE
+        for path in ("brightness", "fused", "raw", "thesis", *CANDIDATES):
+            if path in CANDIDATES:  # a fused net beside the default (TRAINING.md)
+                model = CANDIDATES[path]
+                r = evaluate(out, path="fused", model=weights / model, alignment="median")
             else:
                 r = evaluate(out, path=path, alignment="median")
                 model = None if path == "brightness" else WEIGHT_FILES["depth" if path in ("raw", "thesis") else path]

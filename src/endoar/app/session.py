@@ -315,6 +315,7 @@ class LiveSession:
         plan: a read plan bundle (`endoar.anatomy.plan.Plan`): its airway is the scene, its structures, targets
             and first path are drawn and flown, the tri-planar views cut its volume; `scene` is then ignored.
         depth: "fused" (default) | "thesis" | "raw" (depth networks) | "oracle" (`DEPTH_SOURCES`).
+        depth_model: the depth network's model file (default: the committed weights of `depth`).
         depth_size: (w, h) the depth runs at (default the display size).
         manual: the loop never advances on its own (it still redraws on changes); `step()` advances (tests).
         truth_layer: draw the truth layer from the start (default off).
@@ -330,7 +331,8 @@ class LiveSession:
     def __init__(self, scene: str = "nasal", image_size=(256, 256), *, fps: float = 8.0, speed_mm_s: float = 3.0,
                  seed: int = 0, image_format: str = "jpeg", backend: str = "auto", history: int = 64,
                  triplanar_period_s: float = 1.0, ct_spacing_mm: float = 1.0, start_fraction: float = 0.05,
-                 end_fraction: float = 0.6, plan=None, depth: str = "fused", depth_size=None, manual: bool = False,
+                 end_fraction: float = 0.6, plan=None, depth: str = "fused", depth_model=None, depth_size=None,
+                 manual: bool = False,
                  truth_layer: bool = False, tracker_latency_s: float | None = None,
                  max_annotations: int = MAX_ANNOTATIONS, max_total_points: int = MAX_TOTAL_POINTS,
                  max_polyline_points: int = MAX_POLYLINE_POINTS, max_drag_samples: int = MAX_DRAG_SAMPLES) -> None:
@@ -349,7 +351,7 @@ class LiveSession:
         self.depth_size = None if depth_size is None else tuple(int(v) for v in depth_size)
         self.seed = int(seed)
         # the estimator first: missing weights fail before the twin and the calibration are built
-        self._estimator = None if depth == "oracle" else load_estimator(depth)
+        self._estimator = None if depth == "oracle" else load_estimator(depth, depth_model)
         if plan is not None:
             self.twin = TwinScene.from_plan(plan, seed=seed, image_size=(w, h), backend=backend)
             if self.twin.anatomy.centreline_mm is None:

@@ -66,6 +66,8 @@ def stability(
     calibration: str = typer.Option("estimated", "--calibration", help="estimated (the calibration workflow: camera, hand-eye, registration, latency) or true (the twin's truth, labelled)."),
     no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the replayed compensations (true, naive, none)."),
     metric_scale: MetricScaleOpt = typer.Option(MetricScaleOpt.none, "--metric-scale", help=METRIC_SCALE_HELP),
+    model: Optional[Path] = typer.Option(None, "--model", help="Depth model file of the path's network (default: "
+                                         "the committed weights), e.g. a candidate to compare."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the plots (PNG) and stability.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
@@ -95,11 +97,21 @@ def stability(
     image_size = parse_size(size, *SIZE_LIMITS)
     if calibration not in ("estimated", "true"):
         raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
-    result = evaluate_stability(path=path.value, trials=trials, seed=seed, image_size=image_size,
+    estimator = None
+    if model is not None:
+        if path.value == "oracle":
+            raise UserError("--model: the oracle path has no network")
+        if not model.is_file():
+            raise UserError(f"--model: file {model} not found")
+        from endoar.pipeline.build import load_estimator
+
+        estimator = load_estimator(path.value, model)
+    result = evaluate_stability(path=path.value, estimator=estimator, trials=trials, seed=seed, image_size=image_size,
                                 ablation=not no_ablation, amplitude_mm=amplitude_mm, cycles=cycles, trial_s=trial_s,
                                 rate_hz=rate_hz, sway_mm=sway_mm, calibration=calibration,
                                 metric_scale=metric_scale.value)
     data = result.to_dict()
+    data["model"] = None if model is None else str(model)
     if out is not None:
         import matplotlib.pyplot as plt
 

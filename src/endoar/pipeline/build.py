@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -71,24 +72,26 @@ def pose_source_of(tracker) -> str:
     return "tracker"
 
 
-def load_estimator(path: str):
-    """The DepthEstimator of a path from the committed weights (cached per process).
+def load_estimator(path: str, depth_model=None):
+    """The DepthEstimator of a path from the committed weights, or from the depth model file `depth_model`
+    (cached per process and file).
 
     Raises:
         DataError: the weights are not there (use depth_path="oracle").
     """
-    if path in _ESTIMATORS:
-        return _ESTIMATORS[path]
+    key = (path, None if depth_model is None else str(Path(depth_model).resolve()))
+    if key in _ESTIMATORS:
+        return _ESTIMATORS[key]
     from endoar.depth.infer import WEIGHT_FILES, DepthEstimator, default_weights_dir
 
     wd = default_weights_dir()
-    depth_file = wd / WEIGHT_FILES["fused" if path == "fused" else "depth"]
+    depth_file = Path(depth_model) if depth_model is not None else wd / WEIGHT_FILES["fused" if path == "fused" else "depth"]
     style_file = wd / WEIGHT_FILES["style"] if path == "thesis" else None
     for f in (depth_file, style_file):
         if f is not None and not f.is_file():
             raise DataError(f"depth weights: {f} not found; use depth_path='oracle' or train the depth nets")
     est = DepthEstimator.from_files(path, depth_file, style_file)
-    _ESTIMATORS[path] = est
+    _ESTIMATORS[key] = est
     return est
 
 
