@@ -23,7 +23,7 @@ def heldout(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("path", ["fused", "raw"])
+@pytest.mark.parametrize("path", ["fused", "raw", "thesis"])
 def test_committed_model_figures_on_the_heldout_phantom(heldout, path, capsys):
     capsys.readouterr()
     r = evaluate(heldout, path=path).to_dict()

@@ -61,7 +61,7 @@ def test_brightness_baseline_reproduces_the_issue_figures(sfm_set):
     assert const["abs_rel"] == pytest.approx(0.110, abs=0.003)
 
 
-@pytest.mark.parametrize("path", ["fused", "raw", "fused_wide", "fused_standard"])
+@pytest.mark.parametrize("path", ["fused", "raw", "thesis", "fused_wide", "fused_standard"])
 def test_committed_models_figures_do_not_drift(sfm_set, path):
     out, _ = sfm_set
     pinned = json.loads((default_weights_dir() / "eval_real_sinus.json").read_text())["paths"][path]
