@@ -92,6 +92,30 @@ def test_feature_ar_live_on_the_estimated_calibration(capsys):
     assert "--calibration" in capsys.readouterr()[1]
 
 
+def test_feature_ar_live_model_option(capsys):
+    """--model runs the path's network from another model file (here the previous default fused net)."""
+    from endoar.depth.infer import default_weights_dir
+
+    standard = str(default_weights_dir() / "fused_standard.pt")
+    args = ["ar", "live", "--path", "fused", "--duration", "1.0", "--rate", "10", "--size", "64x64", "--json"]
+    assert main(args) == 0
+    default = json.loads(capsys.readouterr()[0])
+    assert main([*args, "--model", standard]) == 0
+    other = json.loads(capsys.readouterr()[0])
+    assert default["model"] is None and other["model"] == standard and other["depth_source"] == default["depth_source"]
+    assert main([*args, "--model", __file__]) == 2  # the file is loaded: not a model file, one line
+    err = capsys.readouterr()[1]
+    assert "model file" in err and "Traceback" not in err
+    for argv in (["ar", "live", "--path", "oracle", "--model", standard, "--json"],
+                 ["ar", "live", "--model", "/no/such/model.pt", "--json"],
+                 ["serve", "--model", "/no/such/model.pt"], ["serve", "--depth", "oracle", "--model", standard],
+                 ["ar", "run", "--video", "0", "--tracker", "x.mcap", "--camera", "c.json", "--handeye", "h.txt",
+                  "--registration", "r.txt", "--depth", "none", "--model", standard, "--json"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr()[1]
+        assert "--model" in err and "Traceback" not in err
+
+
 def test_feature_ar_live_metric_scale_motion(capsys):
     args = ["ar", "live", "--path", "oracle", "--duration", "1.0", "--rate", "10", "--size", "64x64", "--json"]
     assert main([*args, "--metric-scale", "motion"]) == 0

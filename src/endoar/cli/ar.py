@@ -49,6 +49,24 @@ REVIEW_HELP = ("At the end, write the case for review in 3D Slicer to this folde
                "markups, the structures as STL (patient frame, LPS).")
 
 
+MODEL_HELP = ("Depth model file for the path's network instead of the committed weights (e.g. "
+              "src/endoar/depth/weights/fused_standard.pt; TRAINING.md).")
+
+
+def check_model_option(model: Optional[Path], depth: str) -> Optional[Path]:
+    """--model of `ar stability`, `ar live`, `ar run` and `serve`: a file, and only with a depth network.
+
+    Raises:
+        UserError: a missing file, or --model with no network (oracle / none)."""
+    if model is None:
+        return None
+    if depth in ("oracle", "none"):
+        raise UserError(f"--model: --depth/--path {depth} has no network")
+    if not model.is_file():
+        raise UserError(f"--model: file {model} not found")
+    return model
+
+
 @app.command("stability")
 def stability(
     scene: Scene = typer.Option(Scene.nasal, "--scene", help="Twin scene (the parametric nasal phantom)."),
@@ -66,8 +84,7 @@ def stability(
     calibration: str = typer.Option("estimated", "--calibration", help="estimated (the calibration workflow: camera, hand-eye, registration, latency) or true (the twin's truth, labelled)."),
     no_ablation: bool = typer.Option(False, "--no-ablation", help="Skip the replayed compensations (true, naive, none)."),
     metric_scale: MetricScaleOpt = typer.Option(MetricScaleOpt.none, "--metric-scale", help=METRIC_SCALE_HELP),
-    model: Optional[Path] = typer.Option(None, "--model", help="Depth model file of the path's network (default: "
-                                         "the committed weights), e.g. a candidate to compare."),
+    model: Optional[Path] = typer.Option(None, "--model", help=MODEL_HELP),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the plots (PNG) and stability.json."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
@@ -98,11 +115,7 @@ def stability(
     if calibration not in ("estimated", "true"):
         raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
     estimator = None
-    if model is not None:
-        if path.value == "oracle":
-            raise UserError("--model: the oracle path has no network")
-        if not model.is_file():
-            raise UserError(f"--model: file {model} not found")
+    if check_model_option(model, path.value) is not None:
         from endoar.pipeline.build import load_estimator
 
         estimator = load_estimator(path.value, model)
@@ -166,6 +179,7 @@ def live(
                                          "labelled) or estimated (the twin calibration workflow first, as `ar "
                                          "stability` and `serve`: ~10 s more)."),
     metric_scale: MetricScaleOpt = typer.Option(MetricScaleOpt.none, "--metric-scale", help=METRIC_SCALE_HELP),
+    model: Optional[Path] = typer.Option(None, "--model", help=MODEL_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on the twin (EM tracking with 80 ms latency compensated, asynchronous depth,
@@ -189,12 +203,13 @@ def live(
     from rich.progress import Progress
 
     from endoar.experiments.stability import follow_scripted_annotation
-    from endoar.pipeline.build import twin_runner
+    from endoar.pipeline.build import load_estimator, twin_runner
     from endoar.twin.scene import TwinScene
     from endoar.twin.trajectories import centreline_flythrough
 
     if record is not None and record.exists():
         raise UserError(f"--record: {record} exists; choose a new file")
+    check_model_option(model, path.value)
     if calibration not in ("estimated", "true"):
         raise UserError(f"--calibration: expected estimated or true, got {calibration!r}")
     w, h = parse_size(size, *SIZE_LIMITS)
@@ -244,8 +259,9 @@ def live(
             chain = dict(sensor_from_camera=cal.sensor_from_camera, world_from_tracker=cal.world_from_tracker,
                          camera=cal.camera_at((w, h)), latency_estimate_s=cal.latency_estimate_s,
                          tracker_latency_s=cal.true_latency_s)
-        runner = twin_runner(twin, traj, depth_path=path.value, seed=seed, recorder=recorder, bridge=bridge,
-                             depth_size=(dw, dh), metric_scale=metric_scale.value, **chain)
+        estimator = None if model is None else load_estimator(path.value, model)
+        runner = twin_runner(twin, traj, depth_path=path.value, estimator=estimator, seed=seed, recorder=recorder,
+                             bridge=bridge, depth_size=(dw, dh), metric_scale=metric_scale.value, **chain)
         start = _time.perf_counter()
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task("live AR", total=n)
@@ -269,7 +285,8 @@ def live(
             "annotation_rpe_mm": run.rpe_mm,
             "latency": {**runner.pipeline.latency_summary(), "video_latency_ms": d["video_latency"]["mean_ms"],
                         "tracker_latency_ms": d["tracker_latency_ms"]},
-            "path": path.value, "image_size": [w, h], "depth_size": [dw, dh], "depth_source": d["depth_source"],
+            "path": path.value, "model": None if model is None else str(model), "image_size": [w, h],
+            "depth_size": [dw, dh], "depth_source": d["depth_source"],
             "pose_source": d["pose_source"], "compensation": d["compensation"], "latency_label": "modelled",
             "calibration": labels,  # "true": the twin's own hand-eye / registration / camera (labelled)
             "calibration_source": calibration,
@@ -503,7 +520,8 @@ class Devices:
 
 def open_devices(video: str, tracker: str, camera: Path, handeye: Path, registration: Path, *, tool: str = "Scope",
                  latency_ms: float = 0.0, camera_latency_ms: float = 0.0, depth: str = "fused",
-                 undistort: bool = False, plan: Optional[Path] = None, views: Optional[Path] = None) -> Devices:
+                 undistort: bool = False, plan: Optional[Path] = None, views: Optional[Path] = None,
+                 model: Optional[Path] = None) -> Devices:
     """Parse the device flags of `ar run` / `endoar serve --video ...`, load the calibration files and the depth
     network, open the video (its frames must have --camera's size) and build the tracker source.
 
@@ -518,6 +536,7 @@ def open_devices(video: str, tracker: str, camera: Path, handeye: Path, registra
 
     if depth not in ("fused", "thesis", "raw", "none"):
         raise UserError(f"--depth: expected fused, thesis, raw or none with --video, got {depth!r}")
+    check_model_option(model, depth)
     try:
         cam = CameraModel.load_json(camera)
     except EndoarError as exc:
@@ -553,7 +572,7 @@ def open_devices(video: str, tracker: str, camera: Path, handeye: Path, registra
         estimator = None
         if depth != "none":
             try:
-                estimator = load_estimator(depth)
+                estimator = load_estimator(depth, model)
             except ImportError as exc:
                 raise UserError(f"--depth {depth}: needs torch ({exc}); install endoar[depth] or use "
                                 "--depth none") from None
@@ -592,6 +611,7 @@ def run(
     views: Optional[Path] = typer.Option(None, "--views", help=VIEWS_HELP),
     review: Optional[Path] = typer.Option(None, "--review", help=REVIEW_HELP + " Adds the registration as "
                                                                              "TrackerToPatient.tfm."),
+    model: Optional[Path] = typer.Option(None, "--model", help=MODEL_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object on stdout."),
 ) -> None:
     """Run the live AR pipeline on real devices: video + tracker -> pose sync (hand-eye chain, latency
@@ -611,7 +631,7 @@ def run(
         raise UserError(f"--record: {record} exists; choose a new file")
     dev = open_devices(video, tracker, camera, handeye, registration, tool=tool, latency_ms=latency_ms,
                        camera_latency_ms=camera_latency_ms, depth=depth.value, undistort=undistort, plan=plan,
-                       views=views)
+                       views=views, model=model)
     source, tracker_source = dev.video, dev.tracker
     the_plan, anatomy, world_from_tracker = dev.plan, dev.anatomy, dev.world_from_tracker
     bridge = recorder = None

@@ -20,8 +20,9 @@ from typing import Optional
 
 import typer
 
-from endoar.cli.ar import (CAMERA_HELP, CAMERA_LATENCY_OPTION, HANDEYE_HELP, LATENCY_OPTION, REGISTRATION_HELP,
-                           TOOL_OPTION, TRACKER_HELP, UNDISTORT_OPTION, VIDEO_HELP)
+from endoar.cli.ar import (CAMERA_HELP, CAMERA_LATENCY_OPTION, HANDEYE_HELP, LATENCY_OPTION, MODEL_HELP,
+                           REGISTRATION_HELP, TOOL_OPTION, TRACKER_HELP, UNDISTORT_OPTION, VIDEO_HELP,
+                           check_model_option)
 from endoar.cli.common import UserError
 from endoar.errors import DataError
 
@@ -109,6 +110,7 @@ def serve(
     latency_ms: float = LATENCY_OPTION,
     camera_latency_ms: float = CAMERA_LATENCY_OPTION,
     undistort: bool = UNDISTORT_OPTION,
+    model: Optional[Path] = typer.Option(None, "--model", help=MODEL_HELP),
 ) -> None:
     """Serve the live augmented view: click to annotate, drag to draw, layer toggles, warnings, tri-planar views.
 
@@ -153,6 +155,7 @@ def serve(
         raise UserError(f"--scene: expected nasal or iladder, got {scene!r}")
     if not on_devices and depth not in ("fused", "thesis", "raw", "oracle"):
         raise UserError(f"--depth: expected fused, thesis, raw or oracle, got {depth!r}")
+    check_model_option(model, depth)
     if image_format not in ("jpeg", "png"):
         raise UserError(f"--format: expected jpeg or png, got {image_format!r}")
     if not 0 <= port <= 65535:
@@ -178,7 +181,7 @@ def serve(
         if on_devices:
             session = _device_session(video, tracker, camera, handeye, registration, tool=tool,
                                       latency_ms=latency_ms, camera_latency_ms=camera_latency_ms, depth=depth,
-                                      undistort=undistort, plan=plan, fps=fps, image_format=image_format)
+                                      undistort=undistort, plan=plan, fps=fps, image_format=image_format, model=model)
             _serve(session, sock, host, port, token, allow_host)
             return
         what = f"plan {plan}" if plan is not None else f"{scene} twin"
@@ -186,7 +189,7 @@ def serve(
                    "...", err=True)
         try:
             session = LiveSession(scene, (w, h), fps=fps, image_format=image_format, seed=seed, plan=the_plan,
-                                  depth=depth)
+                                  depth=depth, depth_model=model)
         except DataError as exc:
             text = str(exc)
             option = "--depth" if text.startswith("depth") else "--plan" if plan is not None else "--scene"
@@ -234,7 +237,7 @@ def _serve(session, sock: socket.socket, host: str, port: int, token: Optional[s
 
 def _device_session(video: str, tracker: str, camera: Path, handeye: Path, registration: Path, *, tool: str,
                     latency_ms: float, camera_latency_ms: float, depth: str, undistort: bool, plan: Optional[Path],
-                    fps: float, image_format: str):
+                    fps: float, image_format: str, model: Optional[Path] = None):
     """A LiveSession on the devices of `endoar ar run`'s flags (`endoar.cli.ar.open_devices`), not started.
 
     Raises:
@@ -245,7 +248,7 @@ def _device_session(video: str, tracker: str, camera: Path, handeye: Path, regis
 
     typer.echo(f"endoar serve: opening the devices (video {video}, tracker {tracker}, {depth} depth) ...", err=True)
     dev = open_devices(video, tracker, camera, handeye, registration, tool=tool, latency_ms=latency_ms,
-                       camera_latency_ms=camera_latency_ms, depth=depth, undistort=undistort, plan=plan)
+                       camera_latency_ms=camera_latency_ms, depth=depth, undistort=undistort, plan=plan, model=model)
     calibration = {"source": "given (files)", "camera": str(camera), "handeye": str(handeye),
                    "registration": str(registration), "latency_compensated_ms": float(latency_ms),
                    "camera_latency_ms": float(camera_latency_ms), "undistort": bool(undistort), "tool": str(tool)}
