@@ -220,7 +220,8 @@ def build_depth(report: Report, out_dir, seed: int = 0) -> dict:
         "frames, the thesis's proposed speed-up) and raw (the synthetic-trained depth net on endoscopic frames: what the "
         "style transfer is for). Depth is the network's normalised output mapped to 0.01-25 mm, as in the thesis."
     )
-    from endoar.depth.evaluate import EvalFrames, build_estimator, predict_frames, temporal_consistency, temporal_figure
+    from endoar.depth.evaluate import (EvalFrames, build_estimator, predict_frames, range_band_errors,
+                                      temporal_consistency, temporal_figure)
     from endoar.depth.infer import PATHS, THESIS_GPU_MS, benchmark_paths, default_weights_dir
     from endoar.depth.metrics import THESIS_TABLE_4_1, aggregate, depth_metrics
     from endoar.twin.dataset import write_dataset
@@ -280,6 +281,16 @@ def build_depth(report: Report, out_dir, seed: int = 0) -> dict:
              "RMSE and delta1 without and with per-image median scaling (SCARED / C3VD convention). The thesis's numbers "
              "are on real phantom video; ours on the twin's endoscopic stand-in, so they say how the recipe behaves, not "
              "how it would do on patients.")
+    band_rows = []
+    for path in PATHS:
+        bands = range_band_errors(preds[path], gts, masks)
+        band_rows.append([PATH_LABELS[path]] + [f"{v['views_within_2mm']:.0%} ({v['mae_mm']:.2f} mm, {v['n_views']} views)"
+                                                 if v["n_views"] else "-" for v in bands.values()])
+        summary[f"depth_{path}_within_2mm_10_15"] = bands["10-15"]["views_within_2mm"]
+    sec.grid(["path"] + [f"{k} mm" for k in bands], band_rows)
+    sec.text("The AR bar in depth's own unit: the share of views whose median metric error in a band of true depth is "
+             "under 2 mm (where a click at that distance would land within 2 mm along its ray), and the band's pixel MAE; "
+             "as predicted, no scaling (`endoar depth eval`'s by_range_mm).")
 
     # the real sinus frames (no ground truth: qualitative)
     real = _real_figure(estimators)
