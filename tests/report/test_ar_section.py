@@ -115,7 +115,7 @@ def test_feature_demo_serve_starts_the_live_ui_with_its_defaults(monkeypatch):
     monkeypatch.setattr(serve_mod, "serve", fake)
     assert main(["demo", "--serve", "--seed", "3"]) == 0
     twin = {"host": "127.0.0.1", "port": 8765, "token": None, "scene": "nasal", "size": "256x256", "fps": 8.0,
-            "image_format": "jpeg", "seed": 3, "plan": None, "allow_host": None, "depth": "fused"}
+            "image_format": "jpeg", "seed": 3, "plan": None, "allow_host": None, "depth": "fused", "model": None}
     assert {k: got[k] for k in twin} == twin
     # the device flags (`serve --video ...`, as `ar run`) at their defaults: the twin is served, not devices
     devices = {"video": None, "tracker": None, "camera": None, "handeye": None, "registration": None, "tool": "Scope",
