@@ -139,6 +139,17 @@ def _f(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
+def _pooled_scale_errors(unscaled, depth_err, filtered_err, scales, determined) -> dict:
+    """The metric-scale figures pooled over inferences (one trial's, or all trials' concatenated): the network's
+    own depth error, the chain's once the scale was determined, and the mean applied scale."""
+    applied = scales[scales != 1.0] if scales.size else scales
+    return {"unscaled_depth_mae_mm": _f(np.mean(unscaled)) if len(unscaled) else None,
+            "scaled_depth_mae_mm": _f(np.mean(depth_err[determined])) if determined.any() else None,
+            "scaled_filtered_depth_mae_mm": _f(np.mean(filtered_err[determined])) if determined.any() else None,
+            "n_depth_scaled": int(determined.sum()),
+            "depth_scale_mean": _f(np.mean(applied)) if applied.size else None}
+
+
 def _mean(values) -> float | None:
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
     return _f(v.mean()) if v.size else None
@@ -484,14 +495,9 @@ class StabilityTrial:
         u, sc, ideal = (np.zeros(0) if x is None else x for x in (self.unscaled_depth_err_mm, self.depth_scale,
                                                                   self.ideal_scale))
         st = self.scale_state or {}
-        applied = sc[sc != 1.0] if sc.size else sc
         det = np.zeros(0, dtype=bool) if self.scale_determined is None else self.scale_determined
-        d, fd = self.depth_err_mm, self.filtered_depth_err_mm
-        return {"unscaled_depth_mae_mm": _f(np.mean(u)) if len(u) else None,
-                "scaled_depth_mae_mm": _f(np.mean(d[det])) if det.any() else None,
-                "scaled_filtered_depth_mae_mm": _f(np.mean(fd[det])) if det.any() else None,
-                "n_depth_scaled": int(det.sum()), "click_scaled": self.click_scaled,
-                "depth_scale_mean": _f(np.mean(applied)) if applied.size else None,
+        return {**_pooled_scale_errors(u, self.depth_err_mm, self.filtered_depth_err_mm, sc, det),
+                "click_scaled": self.click_scaled,
                 "depth_scale_final": st.get("estimate"), "depth_scale_spread": st.get("spread"),
                 "depth_scale_determined": st.get("determined"), "n_scale_estimates": st.get("n_total", 0),
                 "n_scale_attempts": st.get("n_attempts", 0), "scale_determined_after_s": _f(self.scale_determined_s),
@@ -583,16 +589,11 @@ class StabilityResult:
                 else np.zeros(0)
             sc = [t.depth_scale for t in self.trials if t.depth_scale is not None]
             sc = np.concatenate(sc) if sc else np.zeros(0)
-            applied = sc[sc != 1.0]
             det = [t.scale_determined if t.scale_determined is not None else np.zeros(len(t.depth_err_mm), bool)
                    for t in self.trials]
             det = np.concatenate(det) if det else np.zeros(0, dtype=bool)
             extra.update({
-                "unscaled_depth_mae_mm": _f(np.mean(u)) if len(u) else None,
-                "scaled_depth_mae_mm": _f(np.mean(d[det])) if det.any() else None,
-                "scaled_filtered_depth_mae_mm": _f(np.mean(fd[det])) if det.any() else None,
-                "n_depth_scaled": int(det.sum()),
-                "depth_scale_mean": _f(np.mean(applied)) if applied.size else None,
+                **_pooled_scale_errors(u, d, fd, sc, det),
                 "depth_scale_final": _mean([p["depth_scale_final"] for p in per]),
                 "depth_scale_spread": _mean([p["depth_scale_spread"] for p in per]),
                 "n_scale_estimates": int(sum(p["n_scale_estimates"] or 0 for p in per)),
