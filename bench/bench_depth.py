@@ -19,7 +19,12 @@ Writes OUT/depth.json:
    "params", "gmacs", "weights", "config"}, "fused": {...}, "raw": {...}}, "thesis_gpu": {...}, "size",
    "threads", "cpu", "load_avg_1min", "peak_rss_mb", "fused_under_33ms": {...}, ...}
 
-Usage: python bench/bench_depth.py --out out/bench [--quick] [--size 256x256] [--threads 2]
+With --baseline-style FILE (an older generator, e.g. `git show REV:src/endoar/depth/weights/style.pt > old.pt`):
+the CycleGAN stage of the committed generator and of FILE, called in turn in one process, one call each per round
+(so the machine's load falls on both alike), per backend: "style_vs_baseline" {backend: {"ms", "baseline_ms",
+"ratio"}} and "style_under_60ms" (the issue's bar, best backend).
+
+Usage: python bench/bench_depth.py --out out/bench [--quick] [--size 256x256] [--threads 2] [--baseline-style OLD.pt]
 """
 
 from __future__ import annotations
@@ -31,7 +36,29 @@ import sys
 import time
 from pathlib import Path
 
-from endoar.depth.infer import benchmark_paths, parse_size
+import numpy as np
+
+from endoar.depth.infer import WEIGHT_FILES, DepthEstimator, benchmark_paths, default_weights_dir, parse_size
+
+
+def style_vs_baseline(baseline, size, repeats: int, threads, weights_dir=None) -> dict:
+    """Median style-stage ms of the committed generator and of `baseline`, interleaved, per backend."""
+    wd = Path(weights_dir) if weights_dir is not None else default_weights_dir()
+    frame = (np.random.default_rng(0).random((size[1], size[0], 3)) * 255).astype(np.uint8)
+    out = {}
+    for backend in ("torch", "onnx"):
+        ests = [DepthEstimator.from_files("thesis", wd / WEIGHT_FILES["depth"], style, backend=backend, threads=threads)
+                for style in (wd / WEIGHT_FILES["style"], Path(baseline))]
+        times = [[], []]
+        for _ in range(3):
+            for e in ests:
+                e.estimate(frame)
+        for _ in range(repeats):
+            for k, e in enumerate(ests):
+                times[k].append(e.estimate(frame).stages_ms["style"])
+        ms, base = float(np.median(times[0])), float(np.median(times[1]))
+        out[backend] = {"ms": ms, "baseline_ms": base, "ratio": ms / base}
+    return out
 
 
 def main() -> int:
@@ -42,6 +69,8 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch and onnxruntime (default: all cores)")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per path and backend (default 30, 5 with --quick)")
     parser.add_argument("--weights", type=Path, default=None, help="folder with depth.pt / fused.pt / style.pt")
+    parser.add_argument("--baseline-style", type=Path, default=None,
+                        help="an older generator file: its style stage timed interleaved with the committed one")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     size = parse_size(args.size)
@@ -52,6 +81,11 @@ def main() -> int:
     fused = result["paths"]["fused"]
     best_fused = min(fused["torch_ms"], fused["onnx_ms"])
     result["fused_under_33ms"] = {"best_ms": best_fused, "ok": bool(best_fused < 33.0)}
+    if args.baseline_style is not None:
+        vs = style_vs_baseline(args.baseline_style, size, repeats, args.threads, args.weights)
+        best_style = min(v["ms"] for v in vs.values())
+        result["style_vs_baseline"] = {**vs, "baseline": str(args.baseline_style)}
+        result["style_under_60ms"] = {"best_ms": best_style, "ok": bool(best_style <= 60.0)}
     result["seconds"] = round(time.perf_counter() - t0, 2)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / "depth.json"
@@ -71,6 +105,10 @@ def main() -> int:
           f"capture to depth {g['capture_to_depth_ms']:.0f} ms")
     print(f"fused path best {best_fused:.1f} ms ({'under' if best_fused < 33 else 'over'} 33 ms); peak RSS "
           f"{result['peak_rss_mb']:.0f} MB; written {out}")
+    for backend, v in result.get("style_vs_baseline", {}).items():
+        if backend != "baseline":
+            print(f"CycleGAN stage ({backend}): {v['ms']:.1f} ms vs baseline {v['baseline_ms']:.1f} ms "
+                  f"(x{v['ratio']:.2f}, interleaved)")
     return 0
 
 
